@@ -1,0 +1,5 @@
+import sys
+
+from incom.cli import main
+
+sys.exit(main())
