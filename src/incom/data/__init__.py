@@ -1,0 +1,1 @@
+"""Data sources that yield batches in the shared schema (see ``incom.batch``)."""

@@ -1,0 +1,1 @@
+"""Simulated environments. Importing this package must not start a renderer."""
