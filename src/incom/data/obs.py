@@ -1,0 +1,133 @@
+"""One ManiSkill3 ``rgb+depth`` observation step -> the policy observation fields of the batch schema.
+
+Shared by the h5 dataset (``incom.data.maniskill_h5``) and the live env wrapper, so training and rollout see
+exactly the same conversion. Privileged object/goal state in ``extra`` never reaches the policy.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from incom.data.pointcloud import fuse_views
+
+# MS-HAB / ManiSkill ``extra`` keys that are object or goal state (paper App. Observation Space: no target pose,
+# no grasp indicator). Matched exactly; PRIVILEGED_EXTRA_TOKENS catches the other tasks' variants by substring.
+PRIVILEGED_EXTRA_KEYS = frozenset({
+    "obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped",  # MS-HAB pick/place/open/close
+    "obj_pose", "goal_pos", "goal_pose", "tcp_to_obj_pos", "obj_to_goal_pos", "tcp_to_goal_pos",  # ManiSkill
+})
+PRIVILEGED_EXTRA_TOKENS = ("obj", "goal", "target", "grasp", "handle", "cube", "peg", "drawer", "door", "marker")
+
+DEFAULT_CAMERAS = ("fetch_head", "fetch_hand")
+
+
+def is_privileged(key: str) -> bool:
+    """True for an ``extra`` key that carries object/goal state (dropped from policy observations)."""
+    k = key.lower()
+    return k in PRIVILEGED_EXTRA_KEYS or any(tok in k for tok in PRIVILEGED_EXTRA_TOKENS)
+
+
+def _np(x: Any, ndim: int, name: str) -> np.ndarray:
+    """To numpy with ``ndim`` dims, squeezing ManiSkill's leading batch dim of 1."""
+    a = x.detach().cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+    if a.ndim == ndim + 1 and a.shape[0] == 1:
+        a = a[0]
+    if a.ndim != ndim:
+        raise ValueError(f"observation field {name!r} has shape {a.shape}, expected {ndim} dims")
+    return a
+
+
+def _get(d: Mapping, key: str, where: str) -> Any:
+    if not isinstance(d, Mapping) or key not in d:
+        present = sorted(d) if isinstance(d, Mapping) else type(d).__name__
+        raise ValueError(f"observation is missing {where}{key!r}; present: {present}")
+    return d[key]
+
+
+def base_pose_matrix(qpos: np.ndarray) -> np.ndarray:
+    """(4, 4) base -> world from the mobile base's virtual joints qpos[:3] = (x, y, yaw), base at z = 0."""
+    x, y, yaw = (float(v) for v in qpos[:3])
+    c, s = np.cos(yaw), np.sin(yaw)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:2, 3] = (x, y)
+    return T
+
+
+def camera_to_base(extrinsic_cv: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+    """(4, 4) OpenCV camera -> base from the (3, 4) world -> camera extrinsic and the base joints."""
+    world_to_cam = np.eye(4)
+    world_to_cam[:3, :] = extrinsic_cv
+    return np.linalg.inv(base_pose_matrix(qpos)) @ np.linalg.inv(world_to_cam)
+
+
+def flatten_extra(extra: Mapping, prefix: str = "") -> list[tuple[str, np.ndarray]]:
+    """Non-privileged ``extra`` values as (name, flat float32 array), in sorted key order (nested dicts too)."""
+    out = []
+    for key in sorted(extra):
+        name = f"{prefix}{key}"
+        if is_privileged(key):
+            continue
+        value = extra[key]
+        if isinstance(value, Mapping):
+            out += flatten_extra(value, prefix=name + "/")
+            continue
+        a = value.detach().cpu().numpy() if isinstance(value, torch.Tensor) else np.asarray(value)
+        out.append((name, a.astype(np.float32).reshape(-1)))
+    return out
+
+
+def depth_to_metres(depth: np.ndarray) -> np.ndarray:
+    """Integer depth is millimetres (ManiSkill int16, MS-HAB uint16); float depth is already metres."""
+    d = depth.astype(np.float32)
+    if np.issubdtype(depth.dtype, np.integer):
+        d /= 1000.0
+    d[~np.isfinite(d) | (d < 0)] = 0.0
+    return d
+
+
+def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator | None = None,
+                cameras: tuple[str, ...] = DEFAULT_CAMERAS) -> dict[str, np.ndarray]:
+    """One ManiSkill3 ``rgb+depth`` step (numpy or torch, optional leading batch dim 1) -> schema fields (numpy).
+
+    Returns images (V,3,H,W) uint8, depth (V,H,W) metres, intrinsics (V,3,3), cam_to_base (V,4,4),
+    point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` and proprio (S,) =
+    concat(qpos, qvel, non-privileged extra values in sorted key order).
+    """
+    agent = _get(raw, "agent", "")
+    qpos = _np(_get(agent, "qpos", "agent/"), 1, "agent/qpos").astype(np.float64)
+    qvel = _np(_get(agent, "qvel", "agent/"), 1, "agent/qvel")
+    extra = raw.get("extra", {})
+    sensor_data, sensor_param = _get(raw, "sensor_data", ""), _get(raw, "sensor_param", "")
+    images, depths, Ks, poses = [], [], [], []
+    for cam in cameras:
+        if cam not in sensor_data or cam not in sensor_param:
+            raise ValueError(f"camera {cam!r} not in observation; sensor_data has {sorted(sensor_data)}, "
+                             f"sensor_param has {sorted(sensor_param)}")
+        data, param = sensor_data[cam], sensor_param[cam]
+        rgb = _np(_get(data, "rgb", f"sensor_data/{cam}/"), 3, f"sensor_data/{cam}/rgb")
+        depth = _np(_get(data, "depth", f"sensor_data/{cam}/"), 3, f"sensor_data/{cam}/depth")
+        images.append(np.ascontiguousarray(rgb[..., :3].transpose(2, 0, 1)).astype(np.uint8))
+        depths.append(depth_to_metres(depth[..., 0]))
+        Ks.append(_np(_get(param, "intrinsic_cv", f"sensor_param/{cam}/"), 2, f"sensor_param/{cam}/intrinsic_cv"))
+        ext = _np(_get(param, "extrinsic_cv", f"sensor_param/{cam}/"), 2, f"sensor_param/{cam}/extrinsic_cv")
+        poses.append(camera_to_base(ext.astype(np.float64), qpos))
+    shapes = {im.shape for im in images}
+    if len(shapes) > 1:
+        raise ValueError(f"cameras {cameras} have different image shapes {sorted(shapes)}; fusion needs one size")
+    out = {
+        "images": np.stack(images),
+        "depth": np.stack(depths).astype(np.float32),
+        "intrinsics": np.stack(Ks).astype(np.float32),
+        "cam_to_base": np.stack(poses).astype(np.float32),
+    }
+    pts = fuse_views(torch.from_numpy(out["depth"]), torch.from_numpy(out["intrinsics"]),
+                     torch.from_numpy(out["cam_to_base"]), n_points, rgb=torch.from_numpy(out["images"]),
+                     generator=generator)
+    out.update({k: v.numpy() for k, v in pts.items()})
+    out["proprio"] = np.concatenate([qpos.astype(np.float32), qvel.astype(np.float32).reshape(-1)]
+                                    + [a for _, a in flatten_extra(extra)]).astype(np.float32)
+    return out
