@@ -1,0 +1,210 @@
+"""Sparse voxel convolution in plain PyTorch (MinkowskiEngine-style), checked against dense ``F.conv3d``.
+
+MinkowskiEngine does not build here and spconv's CPU path is broken, so this is a small gather-matmul-scatter
+implementation. Voxels are addressed by an int64 key ``batch | x | y | z`` (16 bits per axis, offset so negative
+coordinates work); neighbours are found with ``torch.searchsorted`` on the sorted keys, and the resulting kernel map
+is cached on the :class:`SparseTensor` so every submanifold conv at one level reuses it.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+_BITS = 16
+_OFFSET = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+COORD_LIMIT = _OFFSET - 8  # |x|,|y|,|z| bound; the margin keeps key(c) + key(offset) from spilling into the next field
+MAX_BATCH = 1 << (63 - 3 * _BITS)
+
+
+@dataclass
+class SparseTensor:
+    """Features on occupied voxels. ``coords`` (L, 4) int64 = (batch, x, y, z) at this level's resolution.
+
+    ``stride`` is the voxel size relative to the base grid (1, 2, 4 ...). ``kmaps`` caches kernel maps for these
+    coords (shared by tensors with the same coords); never compare or print it.
+    """
+
+    coords: torch.Tensor
+    feats: torch.Tensor
+    stride: int
+    batch_size: int
+    kmaps: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.coords.dim() != 2 or self.coords.shape[1] != 4 or self.coords.dtype != torch.int64:
+            raise ValueError(f"SparseTensor.coords must be (L, 4) int64, got {tuple(self.coords.shape)} "
+                             f"{self.coords.dtype}")
+        if self.feats.dim() != 2 or self.feats.shape[0] != self.coords.shape[0]:
+            raise ValueError(f"SparseTensor.feats must be (L, C) with L = {self.coords.shape[0]}, "
+                             f"got {tuple(self.feats.shape)}")
+        if not 0 < self.batch_size <= MAX_BATCH:
+            raise ValueError(f"SparseTensor.batch_size must be in 1..{MAX_BATCH}, got {self.batch_size}")
+
+    def with_feats(self, feats: torch.Tensor) -> SparseTensor:
+        """Same sites (and kernel-map cache), new features."""
+        return SparseTensor(self.coords, feats, self.stride, self.batch_size, self.kmaps)
+
+
+def encode_keys(coords: torch.Tensor) -> torch.Tensor:
+    """(L, 4) int64 coords -> (L,) int64 keys, ordered batch-major then x, y, z (so sorting groups samples)."""
+    xyz = coords[:, 1:]
+    if xyz.numel() and int(xyz.abs().max()) > COORD_LIMIT:
+        raise ValueError(f"voxel coordinates exceed +-{COORD_LIMIT}: use a larger voxel_size or recentre the cloud")
+    s = xyz + _OFFSET
+    return (coords[:, 0] << (3 * _BITS)) | (s[:, 0] << (2 * _BITS)) | (s[:, 1] << _BITS) | s[:, 2]
+
+
+def decode_keys(keys: torch.Tensor) -> torch.Tensor:
+    """Inverse of :func:`encode_keys`."""
+    return torch.stack((keys >> (3 * _BITS), ((keys >> (2 * _BITS)) & _MASK) - _OFFSET,
+                        ((keys >> _BITS) & _MASK) - _OFFSET, (keys & _MASK) - _OFFSET), dim=1)
+
+
+def voxelize(points: torch.Tensor, feats: torch.Tensor, mask: torch.Tensor | None,
+             voxel_size: float) -> SparseTensor:
+    """Mean-pool (B, N, C) point features into occupied voxels ``floor(p / voxel_size)``; masked points are dropped.
+
+    Sites come out sorted by key (batch-major). A sample with no valid point simply has no sites.
+    """
+    if points.dim() != 3 or points.shape[-1] != 3:
+        raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
+    B, N = points.shape[:2]
+    if feats.dim() != 3 or feats.shape[:2] != (B, N):
+        raise ValueError(f"feats must be ({B}, {N}, C), got {tuple(feats.shape)}")
+    if mask is None:
+        mask = torch.ones(B, N, dtype=torch.bool, device=points.device)
+    if mask.shape != (B, N) or mask.dtype != torch.bool:
+        raise ValueError(f"mask must be ({B}, {N}) bool, got {tuple(mask.shape)} {mask.dtype}")
+    if not voxel_size > 0:
+        raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
+    b, n = mask.nonzero(as_tuple=True)
+    p, f = points[b, n], feats[b, n]
+    if not torch.isfinite(p).all():
+        raise ValueError("points contain NaN or Inf at unmasked positions")
+    xyz = torch.floor(p / voxel_size).to(torch.int64)
+    keys, inverse = torch.unique(encode_keys(torch.cat((b[:, None], xyz), dim=1)), return_inverse=True)
+    counts = torch.bincount(inverse, minlength=keys.numel()).to(f.dtype)
+    pooled = f.new_zeros(keys.numel(), f.shape[1]).index_add_(0, inverse, f) / counts[:, None]
+    return SparseTensor(decode_keys(keys), pooled, stride=1, batch_size=B)
+
+
+def _kernel_offsets(kernel_size: int, device: torch.device) -> torch.Tensor:
+    """(k³, 3) offsets in dense-weight order (x slowest, z fastest), centred: d - k // 2."""
+    r = range(kernel_size)
+    return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.int64, device=device) - kernel_size // 2
+
+
+def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """Neighbour pairs of a submanifold conv, grouped by kernel offset (centre offset excluded).
+
+    Returns (in_idx, out_idx, counts): for offset k (dense order, centre skipped) the pairs are the slice
+    ``sum(counts[:k]) : sum(counts[:k + 1])``; feature ``in_idx`` contributes to site ``out_idx``. Cached on ``x``.
+    """
+    if kernel_size in x.kmaps:
+        return x.kmaps[kernel_size]
+    keys = encode_keys(x.coords)
+    if keys.numel() == 0:
+        empty = keys.new_zeros(0)
+        return empty, empty, [0] * (kernel_size ** 3 - 1)
+    order = torch.argsort(keys)
+    sorted_keys = keys[order]
+    if sorted_keys.numel() > 1 and bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
+        raise ValueError("SparseTensor.coords contain duplicate sites")
+    off = _kernel_offsets(kernel_size, keys.device)
+    off = off[(off != 0).any(dim=1)]
+    deltas = (off[:, 0] << (2 * _BITS)) + (off[:, 1] << _BITS) + off[:, 2]
+    query = keys[None, :] + deltas[:, None]  # (K-1, L): key of the neighbour at each offset
+    pos = torch.searchsorted(sorted_keys, query).clamp_(max=keys.numel() - 1)
+    found = sorted_keys[pos] == query
+    k_idx, out_idx = found.nonzero(as_tuple=True)  # row-major: grouped by offset
+    in_idx = order[pos[k_idx, out_idx]]
+    counts = torch.bincount(k_idx, minlength=off.shape[0]).tolist()
+    x.kmaps[kernel_size] = (in_idx, out_idx, counts)
+    return x.kmaps[kernel_size]
+
+
+def _init_weight(weight: torch.Tensor, bias: torch.Tensor | None, fan_in: int) -> None:
+    """Same bounds as ``nn.Conv3d``'s default init (kaiming-uniform a=sqrt(5)): U(-1/sqrt(fan_in), +)."""
+    bound = 1 / math.sqrt(fan_in)
+    nn.init.uniform_(weight, -bound, bound)
+    if bias is not None:
+        nn.init.uniform_(bias, -bound, bound)
+
+
+class SubmanifoldConv3d(nn.Module):
+    """k³ convolution evaluated only at the input's occupied sites; empty neighbours contribute zero.
+
+    ``weight`` is (k³, in, out) in dense order; equals ``F.conv3d(grid, dense_weight(), padding=k // 2)`` at the
+    occupied sites.
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 3, bias: bool = True):
+        super().__init__()
+        if kernel_size % 2 != 1:
+            raise ValueError(f"SubmanifoldConv3d kernel_size must be odd, got {kernel_size}")
+        self.in_ch, self.out_ch, self.kernel_size = in_ch, out_ch, kernel_size
+        self.weight = nn.Parameter(torch.empty(kernel_size ** 3, in_ch, out_ch))
+        self.bias = nn.Parameter(torch.empty(out_ch)) if bias else None
+        _init_weight(self.weight, self.bias, in_ch * kernel_size ** 3)
+
+    def dense_weight(self) -> torch.Tensor:
+        k = self.kernel_size
+        return self.weight.reshape(k, k, k, self.in_ch, self.out_ch).permute(4, 3, 0, 1, 2)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.feats.shape[1] != self.in_ch:
+            raise ValueError(f"SubmanifoldConv3d expects {self.in_ch} channels, got {x.feats.shape[1]}")
+        centre = self.kernel_size ** 3 // 2
+        out = x.feats @ self.weight[centre]
+        in_idx, out_idx, counts = kernel_map(x, self.kernel_size)
+        if in_idx.numel():
+            # One gather, one matmul per offset on contiguous slices, one scatter-add.
+            gathered = x.feats.index_select(0, in_idx).split(counts)
+            others = [k for k in range(self.kernel_size ** 3) if k != centre]
+            y = torch.cat([g @ self.weight[k] for g, k in zip(gathered, others)])
+            out = out.index_add(0, out_idx, y)
+        if self.bias is not None:
+            out = out + self.bias
+        return x.with_feats(out)
+
+
+class SparseConv3d(nn.Module):
+    """Strided downsampling conv with ``kernel_size == stride`` (non-overlapping cells, as MinkowskiEngine's
+    usual 2/2 downsampler): output sites = unique(floor(coord / stride)); equals dense ``F.conv3d(stride=stride)``
+    at those sites when the dense grid's origin is a multiple of ``stride``.
+    """
+
+    def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 2, stride: int = 2, bias: bool = True):
+        super().__init__()
+        if kernel_size != stride or stride < 2:
+            raise ValueError(f"SparseConv3d supports kernel_size == stride >= 2, got {kernel_size}, {stride}")
+        self.in_ch, self.out_ch, self.kernel_size, self.stride = in_ch, out_ch, kernel_size, stride
+        self.weight = nn.Parameter(torch.empty(kernel_size ** 3, in_ch, out_ch))
+        self.bias = nn.Parameter(torch.empty(out_ch)) if bias else None
+        _init_weight(self.weight, self.bias, in_ch * kernel_size ** 3)
+
+    def dense_weight(self) -> torch.Tensor:
+        k = self.kernel_size
+        return self.weight.reshape(k, k, k, self.in_ch, self.out_ch).permute(4, 3, 0, 1, 2)
+
+    def forward(self, x: SparseTensor) -> SparseTensor:
+        if x.feats.shape[1] != self.in_ch:
+            raise ValueError(f"SparseConv3d expects {self.in_ch} channels, got {x.feats.shape[1]}")
+        s, K = self.stride, self.kernel_size ** 3
+        xyz = x.coords[:, 1:]
+        cell = torch.div(xyz, s, rounding_mode="floor")
+        local = xyz - cell * s  # position inside the cell = kernel tap, in [0, s)³
+        tap = (local[:, 0] * s + local[:, 1]) * s + local[:, 2]
+        keys, out_idx = torch.unique(encode_keys(torch.cat((x.coords[:, :1], cell), dim=1)), return_inverse=True)
+        # Each (cell, tap) slot holds exactly one input voxel, so a copy (not a sum) builds the im2col matrix.
+        cols = x.feats.new_zeros(keys.numel() * K, self.in_ch).index_copy(0, out_idx * K + tap, x.feats)
+        out = cols.reshape(keys.numel(), K * self.in_ch) @ self.weight.reshape(K * self.in_ch, self.out_ch)
+        if self.bias is not None:
+            out = out + self.bias
+        return SparseTensor(decode_keys(keys), out, x.stride * s, x.batch_size)
