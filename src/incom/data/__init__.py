@@ -1,1 +1,40 @@
 """Data sources that yield batches in the shared schema (see ``incom.batch``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+from torch.utils.data import Dataset
+
+from incom.data.maniskill_h5 import ManiSkillH5Dataset, find_h5_files
+from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs
+from incom.data.stats import load_stats, save_stats
+
+
+def _is_lerobot(path: Path) -> bool:
+    return path.is_dir() and (path / "meta" / "info.json").is_file()
+
+
+def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> Dataset:
+    """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5 demos.
+
+    Uses ``config.history``, ``config.horizon``, ``config.cameras``, ``config.seed`` and ``config.n_points``
+    (1024 when the config has none); extra keyword arguments go to the dataset constructor.
+    """
+    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
+    if not paths:
+        raise ValueError("make_dataset needs at least one path")
+    kwargs = dict(history=config.history, horizon=config.horizon, cameras=tuple(config.cameras),
+                  n_points=getattr(config, "n_points", 1024), seed=getattr(config, "seed", 0)) | kwargs
+    lerobot = [p for p in paths if _is_lerobot(p)]
+    if lerobot and len(lerobot) != len(paths):
+        raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos in one dataset")
+    if lerobot:
+        from incom.data.lerobot_v3 import LeRobotDataset  # another format's reader: import only when used
+        return LeRobotDataset(paths, **kwargs)
+    return ManiSkillH5Dataset(find_h5_files(paths), **kwargs)
+
+
+__all__ = ["ManiSkillH5Dataset", "make_dataset", "convert_obs", "PRIVILEGED_EXTRA_KEYS", "find_h5_files",
+           "load_stats", "save_stats"]

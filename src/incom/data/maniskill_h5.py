@@ -1,0 +1,306 @@
+"""ManiSkill3 / MS-HAB ``RecordEpisode`` h5 demos -> samples in the batch schema, streamed from disk.
+
+File layout read (one ``<name>.h5`` + optional ``<name>.json`` sidecar, as ``RecordEpisode`` writes)::
+
+    traj_<k>/actions                                 (T, A) float
+    traj_<k>/obs/agent/{qpos, qvel}                  (T+1, D)
+    traj_<k>/obs/extra/<key>                         (T+1, ...)   privileged keys are never read
+    traj_<k>/obs/sensor_data/<cam>/rgb               (T+1, H, W, 3) uint8
+    traj_<k>/obs/sensor_data/<cam>/depth             (T+1, H, W, 1) int16/uint16 mm (or float metres)
+    traj_<k>/obs/sensor_param/<cam>/{intrinsic_cv (T+1, 3, 3), extrinsic_cv (T+1, 3, 4)}
+    traj_<k>/success (T,) optional; rewards, env_states, ... ignored
+    <name>.json: {"episodes": [{"episode_id": k, "elapsed_steps": T, "success": bool, ...}, ...]}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import h5py
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+from tqdm import tqdm
+
+from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged
+from incom.data.stats import RunningStats, load_stats, save_stats
+from incom.data.windows import EpisodeIndex, split_window, window_bounds
+
+# h5py raises these for truncated/corrupt files and missing members.
+_H5_ERRORS = (OSError, RuntimeError, KeyError, TypeError)
+
+
+@dataclass(frozen=True)
+class _Episode:
+    file: int  # index into ``ManiSkillH5Dataset.files``
+    key: str  # "traj_<k>"
+    length: int  # number of actions T
+
+
+def find_h5_files(paths: Sequence[str | Path]) -> list[Path]:
+    """Expand files and folders (searched recursively) into a sorted list of ``.h5`` files."""
+    if isinstance(paths, (str, Path)):
+        paths = [paths]
+    files: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(p.rglob("*.h5"))
+            if not found:
+                raise ValueError(f"{p}: folder contains no .h5 files")
+            files += found
+        elif p.is_file():
+            files.append(p)
+        else:
+            raise ValueError(f"{p}: no such file or folder")
+    return files
+
+
+def _read_sidecar(path: Path) -> dict[str, dict] | None:
+    """``traj_<k>`` -> its JSON episode entry, or None when the sidecar is absent."""
+    side = path.with_suffix(".json")
+    if not side.exists():
+        return None
+    try:
+        episodes = json.loads(side.read_text())["episodes"]
+        return {f"traj_{ep['episode_id']}": ep for ep in episodes}
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+        raise ValueError(f"{side}: not a ManiSkill trajectory sidecar ({type(e).__name__}: {e})") from e
+
+
+def _traj_keys(h5: h5py.File, path: Path) -> list[str]:
+    keys = [k for k in h5.keys() if k.startswith("traj_") and k[5:].isdigit()]
+    if not keys:
+        raise ValueError(f"{path}: no traj_<k> groups, not a ManiSkill trajectory file "
+                         f"(top-level keys: {sorted(h5.keys())[:10]})")
+    return sorted(keys, key=lambda k: int(k[5:]))
+
+
+def _extra_paths(group: h5py.Group | None, prefix: str = "") -> list[tuple[str, int]]:
+    """Non-privileged datasets under obs/extra as (relative path, per-step size), in sorted order."""
+    if group is None:
+        return []
+    out = []
+    for key in sorted(group.keys()):
+        if is_privileged(key):
+            continue
+        item = group[key]
+        if isinstance(item, h5py.Group):
+            out += _extra_paths(item, f"{prefix}{key}/")
+        else:
+            out.append((f"{prefix}{key}", int(np.prod(item.shape[1:], dtype=np.int64))))
+    return out
+
+
+def _dataset(g: h5py.Group, name: str, where: str) -> h5py.Dataset:
+    item = g.get(name)
+    if not isinstance(item, h5py.Dataset):
+        raise ValueError(f"{where}: missing dataset {name!r}")
+    return item
+
+
+class ManiSkillH5Dataset(Dataset):
+    """Samples (episode e, step t): observation t, history actions t-H..t-1, target actions t..t+Tp-1.
+
+    History before the episode start is zero with ``history_mask`` False; targets past the end repeat the last
+    action (``pad="last"``) with ``action_mask`` False. Episodes shorter than ``min_episode_length`` actions raise
+    (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index comes from
+    group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe workers).
+    Point subsets are deterministic per (seed, index).
+    """
+
+    def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
+                 cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
+                 success_only: bool = False, pad: str = "last"):
+        if history < 0 or horizon < 1 or n_points < 1:
+            raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
+        self.files = find_h5_files(paths)
+        self.history, self.horizon, self.n_points = history, horizon, n_points
+        self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
+        self.min_episode_length, self.success_only = max(1, min_episode_length), success_only
+        self.episodes: list[_Episode] = []
+        self._layout: dict | None = None  # per-step shapes every episode must share
+        for i, path in enumerate(self.files):
+            self._scan_file(i, path)
+        if not self.episodes:
+            raise ValueError(f"no episodes in {[str(f) for f in self.files]}"
+                             + (" (success_only=True kept none)" if success_only else ""))
+        self.index = EpisodeIndex([ep.length for ep in self.episodes])
+        self._handles: dict[int, h5py.File] = {}
+        self._pid: int | None = None
+
+    # ------------------------------------------------------------------ index
+    def _scan_file(self, file_idx: int, path: Path) -> None:
+        sidecar = _read_sidecar(path)
+        try:
+            h5 = h5py.File(path, "r")
+        except _H5_ERRORS as e:
+            raise ValueError(f"{path}: cannot open as HDF5, corrupt or truncated file ({e})") from e
+        with h5:
+            keys = _traj_keys(h5, path)
+            if sidecar is not None:
+                missing = sorted(set(sidecar) - set(keys))
+                if missing:
+                    raise ValueError(f"{path}: sidecar lists episodes missing from the h5 file: {missing[:5]}")
+            for key in keys:
+                try:
+                    length = self._scan_episode(h5[key], f"{path} {key}", (sidecar or {}).get(key))
+                except _H5_ERRORS as e:
+                    raise ValueError(f"{path} {key}: unreadable episode, corrupt or truncated file ({e})") from e
+                if length is not None:
+                    self.episodes.append(_Episode(file_idx, key, length))
+
+    def _scan_episode(self, g: h5py.Group, where: str, meta: dict | None) -> int | None:
+        """Validate one episode's layout from shapes only; its action count, or None if filtered out."""
+        actions = _dataset(g, "actions", where)
+        if actions.ndim != 2:
+            raise ValueError(f"{where}: actions has shape {actions.shape}, expected (T, A)")
+        T = actions.shape[0]
+        if meta is not None and "elapsed_steps" in meta and int(meta["elapsed_steps"]) != T:
+            raise ValueError(f"{where}: {T} actions but the sidecar says elapsed_steps={meta['elapsed_steps']} "
+                             "(truncated file?)")
+        if T < self.min_episode_length:
+            raise ValueError(f"{where}: episode has {T} actions, shorter than min_episode_length="
+                             f"{self.min_episode_length}")
+        obs = g.get("obs")
+        if not isinstance(obs, h5py.Group):
+            raise ValueError(f"{where}: missing group 'obs' (need obs_mode rgb+depth, got keys {sorted(g.keys())})")
+        layout = {"action_dim": actions.shape[1]}
+        steps = {}
+        for name in ("agent/qpos", "agent/qvel"):
+            d = _dataset(obs, name, f"{where} obs")
+            steps[name] = d.shape[0]
+            layout[name] = d.shape[1:]
+        extra = obs.get("extra")
+        layout["extra"] = tuple(_extra_paths(extra if isinstance(extra, h5py.Group) else None))
+        for cam in self.cameras:
+            for name, tail in ((f"sensor_data/{cam}/rgb", (3,)), (f"sensor_data/{cam}/depth", (1,)),
+                               (f"sensor_param/{cam}/intrinsic_cv", None), (f"sensor_param/{cam}/extrinsic_cv", None)):
+                if name not in obs:
+                    present = sorted(obs["sensor_data"].keys()) if "sensor_data" in obs else []
+                    raise ValueError(f"{where}: missing obs/{name} (cameras present: {present})")
+                d = _dataset(obs, name, f"{where} obs")
+                if tail is not None and (d.ndim != 4 or d.shape[-1:] != tail):
+                    raise ValueError(f"{where}: obs/{name} has shape {d.shape}, expected (T+1, H, W, {tail[0]})")
+                steps[name] = d.shape[0]
+                layout[name] = d.shape[1:]
+        for name, n in list(steps.items()) + [(f"extra/{p}", obs["extra"][p].shape[0]) for p, _ in layout["extra"]]:
+            if n != T + 1:
+                raise ValueError(f"{where}: obs/{name} has {n} steps but there are {T} actions "
+                                 f"(expected {T + 1} observations)")
+        self._check_layout(layout, where)
+        if self.success_only and not self._succeeded(g, meta, where):
+            return None
+        return T
+
+    def _check_layout(self, layout: dict, where: str) -> None:
+        if self._layout is None:
+            self._layout = layout
+            return
+        for key, value in layout.items():
+            if self._layout[key] != value:
+                raise ValueError(f"{where}: {key} is {value}, but earlier episodes have {self._layout[key]}")
+
+    @staticmethod
+    def _succeeded(g: h5py.Group, meta: dict | None, where: str) -> bool:
+        if meta is not None and "success" in meta:
+            return bool(meta["success"])
+        if "success" in g and len(g["success"]):
+            return bool(g["success"][-1])
+        raise ValueError(f"{where}: success_only=True but neither the sidecar nor the h5 has 'success'")
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def action_dim(self) -> int:
+        return int(self._layout["action_dim"])
+
+    @property
+    def proprio_dim(self) -> int:
+        lay = self._layout
+        return int(np.prod(lay["agent/qpos"]) + np.prod(lay["agent/qvel"]) + sum(n for _, n in lay["extra"]))
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    # ------------------------------------------------------------------ reading
+    def _file(self, file_idx: int) -> h5py.File:
+        if self._pid != os.getpid():  # inherited handles are not fork-safe: reopen in each worker
+            self._handles, self._pid = {}, os.getpid()
+        if file_idx not in self._handles:
+            path = self.files[file_idx]
+            try:
+                self._handles[file_idx] = h5py.File(path, "r")
+            except _H5_ERRORS as e:
+                raise ValueError(f"{path}: cannot open as HDF5, corrupt or truncated file ({e})") from e
+        return self._handles[file_idx]
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_handles"], state["_pid"] = {}, None
+        return state
+
+    def _read_obs(self, obs: h5py.Group, t: int) -> dict:
+        raw = {"agent": {k: obs["agent"][k][t] for k in ("qpos", "qvel")}, "extra": {},
+               "sensor_data": {}, "sensor_param": {}}
+        for path, _ in self._layout["extra"]:
+            *parents, leaf = path.split("/")
+            node = raw["extra"]
+            for p in parents:
+                node = node.setdefault(p, {})
+            node[leaf] = obs["extra"][path][t]
+        for cam in self.cameras:
+            raw["sensor_data"][cam] = {k: obs["sensor_data"][cam][k][t] for k in ("rgb", "depth")}
+            raw["sensor_param"][cam] = {k: obs["sensor_param"][cam][k][t] for k in ("intrinsic_cv", "extrinsic_cv")}
+        return raw
+
+    def _generator(self, index: int) -> torch.Generator:
+        seed = np.random.SeedSequence([self.seed, index]).generate_state(1, np.uint64)[0]
+        return torch.Generator().manual_seed(int(seed))
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        e, t = self.index.locate(int(index))
+        ep = self.episodes[e]
+        where = f"{self.files[ep.file]} {ep.key} step {t}"
+        lo, hi = window_bounds(t, ep.length, self.history, self.horizon)
+        try:
+            g = self._file(ep.file)[ep.key]
+            raw = self._read_obs(g["obs"], t)
+            chunk = np.asarray(g["actions"][lo:hi], dtype=np.float32)
+        except _H5_ERRORS as ex:
+            raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
+        try:
+            sample = convert_obs(raw, n_points=self.n_points, generator=self._generator(int(index)),
+                                 cameras=self.cameras)
+        except ValueError as ex:
+            raise ValueError(f"{where}: {ex}") from ex
+        sample.update(split_window(chunk, t, ep.length, self.history, self.horizon, pad=self.pad))
+        out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
+        out["episode_index"], out["step"] = torch.tensor(e), torch.tensor(t)
+        return out
+
+    # ------------------------------------------------------------------ statistics
+    def stats(self, progress: bool = True) -> dict[str, np.ndarray]:
+        """Action min/max and proprio mean/std over every sampled step, streamed one episode at a time."""
+        acc = RunningStats()
+        for ep in tqdm(self.episodes, desc="normalisation stats", disable=not progress):
+            where = f"{self.files[ep.file]} {ep.key}"
+            try:
+                g = self._file(ep.file)[ep.key]
+                obs = g["obs"]
+                parts = [obs["agent"]["qpos"][: ep.length], obs["agent"]["qvel"][: ep.length]]
+                parts += [obs["extra"][p][: ep.length].reshape(ep.length, -1) for p, _ in self._layout["extra"]]
+                acc.update(g["actions"][:], np.concatenate([np.asarray(p, np.float64) for p in parts], axis=1))
+            except _H5_ERRORS as ex:
+                raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
+        return acc.result()
+
+    def save_stats(self, path: str | Path, stats: dict | None = None) -> dict[str, np.ndarray]:
+        """Compute (unless given) and write the stats JSON; returns the stats."""
+        stats = self.stats() if stats is None else stats
+        save_stats(stats, path)
+        return stats
+
+    load_stats = staticmethod(load_stats)

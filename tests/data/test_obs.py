@@ -1,0 +1,99 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs, is_privileged
+from incom.data.pointcloud import backproject
+
+from conftest import intrinsic, look_forward_extrinsic
+
+IMG = 32
+
+
+def raw_obs(base=(1.0, 2.0, math.pi / 2), cam_offset=0.5, depth_mm=2000, batch=False, torch_in=False):
+    """Base at (x, y, yaw); both cameras 1 m up, ``cam_offset`` ahead of the base, looking along its heading."""
+    x, y, yaw = base
+    qpos = np.zeros(15, np.float32)
+    qpos[:3] = base
+    cam_pos = np.array([x + cam_offset * math.cos(yaw), y + cam_offset * math.sin(yaw), 1.0])
+    rng = np.random.default_rng(0)
+    cam = lambda: {"rgb": rng.integers(0, 256, (IMG, IMG, 3), dtype=np.uint8),  # noqa: E731
+                   "depth": np.full((IMG, IMG, 1), depth_mm, np.int16)}
+    par = lambda: {"intrinsic_cv": intrinsic(IMG), "extrinsic_cv": look_forward_extrinsic(cam_pos, yaw),  # noqa
+                   "cam2world_gl": np.eye(4)}
+    raw = {"agent": {"qpos": qpos, "qvel": np.arange(15, dtype=np.float32)},
+           "extra": {"tcp_pose_wrt_base": np.arange(7, dtype=np.float32) + 100,
+                     "obj_pose_wrt_base": np.ones(7), "goal_pos_wrt_base": np.ones(3), "is_grasped": np.array(True)},
+           "sensor_data": {"fetch_head": cam(), "fetch_hand": cam()},
+           "sensor_param": {"fetch_head": par(), "fetch_hand": par()}}
+
+    def wrap(d):
+        if isinstance(d, dict):
+            return {k: wrap(v) for k, v in d.items()}
+        a = np.asarray(d)[None] if batch else np.asarray(d)
+        return torch.from_numpy(a) if torch_in else a
+    return wrap(raw)
+
+
+def test_cam_to_base_geometry_sees_known_point():
+    # Base at (1, 2) facing world +y; camera 0.5 m ahead, 1 m up; a wall 2 m in front of the camera.
+    out = convert_obs(raw_obs(), n_points=4096)
+    expected = np.array([[0, 0, 1, 0.5], [-1, 0, 0, 0], [0, -1, 0, 1.0], [0, 0, 0, 1]], np.float32)
+    np.testing.assert_allclose(out["cam_to_base"][0], expected, atol=1e-6)
+    pts = out["point_cloud"][out["point_mask"]]
+    assert len(pts) == 2 * IMG * IMG
+    np.testing.assert_allclose(pts[:, 0], 2.5, atol=1e-5)  # the wall is 2.5 m ahead of the base
+    c = IMG // 2 - 1  # the optical-axis pixel sees the point straight ahead at camera height
+    grid = backproject(*(torch.from_numpy(out[k][0]) for k in ("depth", "intrinsics", "cam_to_base")))
+    np.testing.assert_allclose(grid[c, c].numpy(), [2.5, 0, 1.0], atol=1e-5)
+    assert out["depth"].dtype == np.float32 and out["depth"][0, 0, 0] == pytest.approx(2.0)
+
+
+def test_privileged_extras_never_reach_proprio():
+    raw = raw_obs()
+    out = convert_obs(raw)
+    expected = np.concatenate([raw["agent"]["qpos"], raw["agent"]["qvel"], raw["extra"]["tcp_pose_wrt_base"]])
+    np.testing.assert_array_equal(out["proprio"], expected.astype(np.float32))
+    for key in ("obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped"):
+        raw["extra"][key] = np.full_like(np.asarray(raw["extra"][key], float), 7.0)
+    np.testing.assert_array_equal(convert_obs(raw)["proprio"], out["proprio"])
+    assert {"obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped"} <= PRIVILEGED_EXTRA_KEYS
+    assert is_privileged("cube_pose") and is_privileged("target_pos") and not is_privileged("tcp_pose_wrt_base")
+
+
+def test_torch_batched_input_matches_numpy():
+    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    a = convert_obs(raw_obs(), generator=g(), n_points=256)
+    b = convert_obs(raw_obs(batch=True, torch_in=True), generator=g(), n_points=256)
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert a["images"].shape == (2, 3, IMG, IMG) and a["images"].dtype == np.uint8
+
+
+def test_point_subset_deterministic_given_generator():
+    raw = raw_obs()
+    a = convert_obs(raw, n_points=100, generator=torch.Generator().manual_seed(1))
+    b = convert_obs(raw, n_points=100, generator=torch.Generator().manual_seed(1))
+    c = convert_obs(raw, n_points=100, generator=torch.Generator().manual_seed(2))
+    np.testing.assert_array_equal(a["point_rgb"], b["point_rgb"])
+    assert not np.array_equal(a["point_rgb"], c["point_rgb"])
+
+
+def test_invalid_depth_is_zero_and_not_a_point():
+    raw = raw_obs(depth_mm=-5)
+    raw["sensor_data"]["fetch_hand"]["depth"][:] = 1000
+    out = convert_obs(raw, n_points=4096)
+    assert (out["depth"][0] == 0).all()
+    assert out["point_mask"].sum() == IMG * IMG
+
+
+def test_missing_camera_names_it_and_the_present_ones():
+    raw = raw_obs()
+    del raw["sensor_data"]["fetch_hand"]
+    with pytest.raises(ValueError, match=r"fetch_hand.*fetch_head"):
+        convert_obs(raw)
+    with pytest.raises(ValueError, match="qvel"):
+        convert_obs({"agent": {"qpos": np.zeros(15)}, "sensor_data": {}, "sensor_param": {}})
