@@ -1,0 +1,463 @@
+"""LeRobot v3 datasets from a local folder -> samples in the batch schema (no ``lerobot`` install needed).
+
+Layout read (LeRobot ``codebase_version`` v3.0)::
+
+    meta/info.json                       fps, features, data_path, video_path templates
+    meta/episodes/chunk-*/file-*.parquet one row per episode: data/{chunk,file}_index, dataset_{from,to}_index,
+                                         videos/<key>/{chunk_index, file_index, from_timestamp, to_timestamp}
+    data/chunk-*/file-*.parquet          one row per frame: action, observation.state, timestamp, frame_index,
+                                         episode_index, index, and any array features
+    videos/<key>/chunk-*/file-*.mp4      several episodes per file, episode e starts at its from_timestamp
+
+Feature names used: ``action`` (A,), ``observation.state`` (S,), camera ``observation.images.<cam>`` (video or
+image); optional ``observation.depth.<cam>`` (video gray16 millimetres, or an array: float metres / integer mm),
+``observation.intrinsics.<cam>`` (3, 3) and ``observation.cam_to_base.<cam>`` (4, 4, OpenCV camera -> base).
+With depth + intrinsics + cam_to_base for every camera the point cloud is fused from depth (``fuse_views``).
+Choice: these depth/camera names follow LeRobot's ``observation.images.<cam>`` naming; LeRobot has no standard.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+from collections import OrderedDict
+from pathlib import Path
+from typing import Sequence
+
+import av
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+from torch.utils.data import Dataset
+
+from incom.data.obs import depth_to_metres
+from incom.data.pointcloud import fuse_views
+from incom.data.stats import RunningStats
+from incom.data.windows import EpisodeIndex, split_window, window_bounds
+
+IMAGE_PREFIX, DEPTH_PREFIX = "observation.images.", "observation.depth."
+K_PREFIX, POSE_PREFIX = "observation.intrinsics.", "observation.cam_to_base."
+ACTION, STATE = "action", "observation.state"
+VISUAL_DTYPES = ("video", "image")
+
+
+def _is_list(t: pa.DataType) -> bool:
+    return pa.types.is_list(t) or pa.types.is_large_list(t) or pa.types.is_fixed_size_list(t)
+
+
+def column_array(table: pa.Table, key: str, shape: Sequence[int], where: str) -> np.ndarray:
+    """A (nested) list or scalar column -> (rows, *shape) numpy; ValueError naming file and field if it misfits."""
+    if key not in table.column_names:
+        raise ValueError(f"{where}: no column {key!r} (has {table.column_names})")
+    arr = table.column(key).combine_chunks()
+    if arr.null_count:
+        raise ValueError(f"{where}: column {key!r} has {arr.null_count} null rows")
+    while _is_list(arr.type):
+        arr = arr.flatten()
+    values = arr.to_numpy(zero_copy_only=False)
+    n, size = len(table), int(np.prod(shape))
+    if values.size != n * size:
+        raise ValueError(f"{where}: column {key!r} holds {values.size} values for {n} rows of shape {list(shape)}")
+    return values.reshape(n, *shape)
+
+
+def _read_json(path: Path) -> dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"{path}: cannot read LeRobot metadata ({e})") from e
+
+
+def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    try:
+        return pq.read_table(path, columns=columns)
+    except (OSError, pa.ArrowInvalid, KeyError) as e:
+        raise ValueError(f"{path}: cannot read parquet ({e})") from e
+
+
+def read_episodes(root: Path, video_keys: Sequence[str]) -> list[dict]:
+    """Rows of meta/episodes/*/*.parquet (only the columns we use), sorted by episode_index."""
+    files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
+    if not files:
+        raise ValueError(f"{root}: no meta/episodes/chunk-*/file-*.parquet (not a LeRobot v3 dataset?)")
+    cols = ["episode_index", "data/chunk_index", "data/file_index", "dataset_from_index", "dataset_to_index"]
+    for key in video_keys:
+        cols += [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
+    rows = []
+    for f in files:
+        schema = pq.read_schema(f)
+        missing = [c for c in cols if c not in schema.names]
+        if missing:
+            raise ValueError(f"{f}: episode index lacks columns {missing}")
+        rows += _read_parquet(f, cols).to_pylist()
+    rows.sort(key=lambda r: r["episode_index"])
+    return rows
+
+
+class LeRobotDataset(Dataset):
+    """Every frame of every episode as one sample: obs at frame t, history actions t-H..t-1, targets t..t+Tp-1.
+
+    Items match ``ManiSkillH5Dataset``: batch-schema tensors without batch dim plus ``episode_index``/``step``.
+    Video frames are found by timestamp (episode from_timestamp + frame timestamp) within ``0.25 / fps``.
+    Decoded episodes are cached (``cache_episodes`` per camera stream) since training revisits them.
+    """
+
+    def __init__(self, root: str | Path, *, history: int = 8, horizon: int = 8, n_points: int = 1024,
+                 cameras: Sequence[str] | None = None, seed: int = 0, pad: str = "last", cache_episodes: int = 8):
+        self.root = Path(root)
+        self.info = _read_json(self.root / "meta" / "info.json")
+        self.history, self.horizon, self.n_points, self.seed, self.pad = history, horizon, n_points, seed, pad
+        try:
+            self.fps = float(self.info["fps"])
+            self.features: dict = self.info["features"]
+            self.data_path: str = self.info["data_path"]
+        except (KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{self.root}/meta/info.json: missing or bad field {e}") from e
+        for key in (ACTION, STATE):
+            if key not in self.features:
+                raise ValueError(f"{self.root}/meta/info.json: no feature {key!r} (has {sorted(self.features)})")
+        self.cameras = self._pick_cameras(cameras)
+        self._visual = {k: f for k, f in self.features.items() if f.get("dtype") in VISUAL_DTYPES}
+        video_keys = [k for k in self._visual if self._visual[k]["dtype"] == "video" and self._used(k)]
+        self.episodes = read_episodes(self.root, video_keys)
+        self._frames = self._load_tables()
+        self.index = EpisodeIndex([len(ep[ACTION]) for ep in self._frames])
+        self._cache: OrderedDict = OrderedDict()
+        self.cache_episodes = cache_episodes
+        self.has_depth = all(f"{DEPTH_PREFIX}{c}" in self.features for c in self.cameras) and bool(self.cameras)
+        self.has_points = self.has_depth and all(
+            f"{p}{c}" in self.features for c in self.cameras for p in (K_PREFIX, POSE_PREFIX))
+
+    # ------------------------------------------------------------------ metadata
+    def _pick_cameras(self, cameras) -> tuple[str, ...]:
+        found = [k[len(IMAGE_PREFIX):] for k, f in self.features.items()
+                 if k.startswith(IMAGE_PREFIX) and f.get("dtype") in VISUAL_DTYPES
+                 and not f.get("info", {}).get("video.is_depth_map", False)]
+        if cameras is None:
+            return tuple(found)
+        missing = [c for c in cameras if c not in found]
+        if missing:
+            raise ValueError(f"{self.root}: camera(s) {missing} not in the dataset; it has {found}")
+        return tuple(cameras)
+
+    def _used(self, key: str) -> bool:
+        return any(key in (f"{IMAGE_PREFIX}{c}", f"{DEPTH_PREFIX}{c}") for c in self.cameras)
+
+    def _shape(self, key: str) -> tuple[int, ...]:
+        return tuple(int(s) for s in self.features[key].get("shape", [1]))
+
+    @property
+    def action_dim(self) -> int:
+        return int(np.prod(self._shape(ACTION)))
+
+    @property
+    def proprio_dim(self) -> int:
+        return int(np.prod(self._shape(STATE)))
+
+    @property
+    def robot_type(self) -> str | None:
+        return self.info.get("robot_type")
+
+    def __len__(self) -> int:
+        return len(self.index)
+
+    # ------------------------------------------------------------------ tabular data
+    def _array_keys(self) -> list[str]:
+        keys = [ACTION, STATE, "timestamp"]
+        for c in self.cameras:
+            for p in (K_PREFIX, POSE_PREFIX, DEPTH_PREFIX):
+                key = f"{p}{c}"
+                if key in self.features and self.features[key].get("dtype") not in VISUAL_DTYPES:
+                    keys.append(key)
+        return keys
+
+    def _load_tables(self) -> list[dict[str, np.ndarray]]:
+        """Per episode, its non-video columns as numpy (ordered by frame_index); one read per data file."""
+        keys = self._array_keys() + [f"{IMAGE_PREFIX}{c}" for c in self.cameras
+                                     if self.features[f"{IMAGE_PREFIX}{c}"]["dtype"] == "image"]
+        tables: dict[Path, pa.Table] = {}
+        out = []
+        for ep in self.episodes:
+            e = ep["episode_index"]
+            path = self.root / self.data_path.format(chunk_index=ep["data/chunk_index"],
+                                                     file_index=ep["data/file_index"])
+            if path not in tables:
+                if not path.is_file():
+                    raise ValueError(f"{self.root}: episode {e} points to missing data file {path}")
+                tables[path] = _read_parquet(path, keys + ["episode_index", "frame_index"])
+            t = tables[path]
+            rows = t.filter(pc.equal(t.column("episode_index"), e)).sort_by("frame_index")
+            where = f"{path} episode {e}"
+            expected = ep["dataset_to_index"] - ep["dataset_from_index"]
+            if len(rows) != expected or len(rows) == 0:
+                raise ValueError(f"{where}: {len(rows)} rows, but meta/episodes says {expected}")
+            frames = {k: self._column(rows, k, where) for k in keys}
+            for k in (ACTION, STATE):
+                if not np.isfinite(frames[k]).all():
+                    raise ValueError(f"{where}: field {k!r} contains NaN or Inf")
+            out.append(frames)
+        return out
+
+    def _column(self, rows: pa.Table, key: str, where: str) -> np.ndarray:
+        if key.startswith(IMAGE_PREFIX):  # image features: a struct of encoded bytes per row
+            return np.asarray(rows.column(key).combine_chunks().field("bytes").to_pylist(), dtype=object)
+        shape = self._shape(key) if key in self.features else (1,)
+        arr = column_array(rows, key, shape, where)
+        if key in (ACTION, STATE):
+            return arr.reshape(len(arr), -1).astype(np.float32)
+        return arr.reshape(len(arr)) if key == "timestamp" else arr
+
+    # ------------------------------------------------------------------ video
+    def _video_frames(self, key: str, e: int) -> np.ndarray:
+        """All frames of episode ``e`` in video ``key``, in frame order, as uint8 (L, H, W, 3) or uint16 (L, H, W)."""
+        cache_key = (key, e)
+        if cache_key in self._cache:
+            self._cache.move_to_end(cache_key)
+            return self._cache[cache_key]
+        ep, frames = self.episodes[e], self._frames[e]
+        path = self.root / self.info["video_path"].format(video_key=key, chunk_index=ep[f"videos/{key}/chunk_index"],
+                                                          file_index=ep[f"videos/{key}/file_index"])
+        wanted = ep[f"videos/{key}/from_timestamp"] + frames["timestamp"].astype(np.float64)
+        depth = bool(self.features[key].get("info", {}).get("video.is_depth_map", False))
+        decoded = decode_video(path, wanted, tolerance=0.25 / self.fps, gray16=depth,
+                               where=f"{path} episode {ep['episode_index']}")
+        self._cache[cache_key] = decoded
+        while len(self._cache) > self.cache_episodes * max(len(self.cameras), 1) * 2:
+            self._cache.popitem(last=False)
+        return decoded
+
+    def _image(self, cam: str, e: int, t: int) -> np.ndarray:
+        key = f"{IMAGE_PREFIX}{cam}"
+        if self.features[key]["dtype"] == "image":
+            from PIL import Image
+            rgb = np.asarray(Image.open(io.BytesIO(self._frames[e][key][t])).convert("RGB"))
+        else:
+            rgb = self._video_frames(key, e)[t]
+        return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+    def _depth(self, cam: str, e: int, t: int) -> np.ndarray:
+        key = f"{DEPTH_PREFIX}{cam}"
+        if self.features[key].get("dtype") == "video":
+            return self._video_frames(key, e)[t].astype(np.float32) / 1000.0  # gray16 video holds millimetres
+        return depth_to_metres(np.asarray(self._frames[e][key][t]).reshape(self._shape(key)[-2:]))
+
+    # ------------------------------------------------------------------ samples
+    def _generator(self, index: int) -> torch.Generator:
+        seed = np.random.SeedSequence([self.seed, index]).generate_state(1, np.uint64)[0]
+        return torch.Generator().manual_seed(int(seed))
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        e, t = self.index.locate(int(index))
+        frames = self._frames[e]
+        sample = {"proprio": frames[STATE][t]}
+        if self.cameras:
+            sample["images"] = np.stack([self._image(c, e, t) for c in self.cameras])
+        if self.has_depth:
+            sample["depth"] = np.stack([self._depth(c, e, t) for c in self.cameras])
+        if self.has_points:
+            sample["intrinsics"] = np.stack([frames[f"{K_PREFIX}{c}"][t] for c in self.cameras]).astype(np.float32)
+            sample["cam_to_base"] = np.stack([frames[f"{POSE_PREFIX}{c}"][t] for c in self.cameras]
+                                             ).astype(np.float32)
+            sample.update({k: v.numpy() for k, v in fuse_views(
+                torch.from_numpy(sample["depth"]), torch.from_numpy(sample["intrinsics"]),
+                torch.from_numpy(sample["cam_to_base"]), self.n_points, rgb=torch.from_numpy(sample["images"]),
+                generator=self._generator(int(index))).items()})
+        L = len(frames[ACTION])
+        lo, hi = window_bounds(t, L, self.history, self.horizon)
+        sample.update(split_window(frames[ACTION][lo:hi], t, L, self.history, self.horizon, pad=self.pad))
+        out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
+        out["episode_index"], out["step"] = torch.tensor(self.episodes[e]["episode_index"]), torch.tensor(t)
+        return out
+
+    def stats(self) -> dict[str, np.ndarray]:
+        """Action min/max and proprio mean/std over every frame (tabular columns only, no video decoding)."""
+        acc = RunningStats()
+        for frames in self._frames:
+            acc.update(frames[ACTION], frames[STATE])
+        return acc.result()
+
+
+def decode_video(path: Path, timestamps: np.ndarray, *, tolerance: float, gray16: bool = False,
+                 where: str = "") -> np.ndarray:
+    """Decode the frames nearest to ``timestamps`` (seconds, ascending) from one video file.
+
+    Seeks to the keyframe before the first timestamp and decodes up to the last; a timestamp with no frame
+    within ``tolerance`` is a ValueError naming the file, episode and time.
+    """
+    if not path.is_file():
+        raise ValueError(f"{where}: missing video file {path}")
+    fmt = "gray16le" if gray16 else "rgb24"
+    pts, images = [], []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            tb = stream.time_base
+            container.seek(max(int(math.floor((timestamps[0] - tolerance) / tb)), 0), stream=stream,
+                           backward=True, any_frame=False)
+            for frame in container.decode(stream):
+                ts = float(frame.pts * tb)
+                if ts < timestamps[0] - tolerance:
+                    continue
+                if ts > timestamps[-1] + tolerance:
+                    break
+                pts.append(ts)
+                images.append(frame.to_ndarray(format=fmt))
+    except av.error.FFmpegError as e:
+        raise ValueError(f"{where}: cannot decode {path} ({e})") from e
+    if not pts:
+        raise ValueError(f"{where}: no video frames in {path} between {timestamps[0]:.3f}s and {timestamps[-1]:.3f}s")
+    pts = np.asarray(pts)
+    nearest = np.abs(pts[None, :] - timestamps[:, None]).argmin(1)
+    err = np.abs(pts[nearest] - timestamps)
+    if (err > tolerance).any():
+        bad = int(np.argmax(err > tolerance))
+        raise ValueError(f"{where}: no frame within {tolerance:.4f}s of t={timestamps[bad]:.4f}s in {path} "
+                         f"(nearest {pts[nearest[bad]]:.4f}s)")
+    return np.stack([images[i] for i in nearest])
+
+
+# ---------------------------------------------------------------------- synthetic datasets (tests, demos)
+def _list_array(values: np.ndarray) -> pa.Array:
+    """(rows, *shape) numpy -> nested fixed-size-list arrow column (what LeRobot/HF datasets write)."""
+    arr = pa.array(values.reshape(-1))
+    for size in reversed(values.shape[1:]):
+        arr = pa.FixedSizeListArray.from_arrays(arr, size)
+    return arr
+
+
+def _write_video(path: Path, frames: np.ndarray, fps: int, gray16: bool) -> None:
+    """Lossless mp4: libx264rgb crf 0 for RGB, ffv1 gray16le for depth (both decode bit-exactly)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("ffv1" if gray16 else "libx264rgb", rate=fps)
+        stream.height, stream.width = frames.shape[1:3]
+        stream.pix_fmt = "gray16le" if gray16 else "rgb24"
+        if not gray16:
+            stream.options = {"crf": "0", "preset": "ultrafast", "g": "4"}
+        for f in frames:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format=stream.pix_fmt)):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def _synthetic_episode(rng: np.random.Generator, L: int, A: int, S: int, cameras, size: int, depth: bool) -> dict:
+    from incom.testing import camera_rig
+    K, pose = camera_rig(1, len(cameras), size, size)
+    ep = {"action": rng.uniform(-1, 1, (L, A)).astype(np.float32),
+          "state": rng.normal(size=(L, S)).astype(np.float32),
+          "images": {c: rng.integers(0, 256, (L, size, size, 3), dtype=np.uint8) for c in cameras}}
+    if depth:
+        ep["depth_mm"] = {c: rng.integers(500, 2500, (L, size, size), dtype=np.uint16) for c in cameras}
+        ep["intrinsics"] = {c: np.repeat(K[0, v].numpy()[None], L, 0) for v, c in enumerate(cameras)}
+        ep["cam_to_base"] = {c: np.repeat(pose[0, v].numpy()[None], L, 0) for v, c in enumerate(cameras)}
+    return ep
+
+
+def write_synthetic_dataset(root: str | Path, *, n_episodes: int = 3, lengths: Sequence[int] | None = None,
+                            action_dim: int = 16, proprio_dim: int = 14, cameras=("cam_high", "cam_left_wrist"),
+                            image_size: int = 32, fps: int = 10, depth: str | None = "video",
+                            episodes_per_file: int = 2, robot_type: str = "cobot_magic", seed: int = 0) -> list[dict]:
+    """Write a small random LeRobot v3 dataset; returns the per-episode ground-truth arrays.
+
+    Several episodes share each data/video file (``episodes_per_file``) so from/to offsets are exercised.
+    ``depth``: "video" (ffv1 gray16 mm), "array" (uint16 mm parquet column) or None.
+    """
+    if depth not in ("video", "array", None):
+        raise ValueError(f"depth must be 'video', 'array' or None, got {depth!r}")
+    root, rng = Path(root), np.random.default_rng(seed)
+    lengths = list(lengths or [8 + 3 * i for i in range(n_episodes)])
+    eps = [_synthetic_episode(rng, L, action_dim, proprio_dim, cameras, image_size, depth is not None)
+           for L in lengths]
+    info = _synthetic_info(len(eps), sum(lengths), action_dim, proprio_dim, cameras, image_size, fps, depth,
+                           robot_type)
+    ep_rows, index = [], 0
+    for f0 in range(0, len(eps), episodes_per_file):
+        group = list(range(f0, min(f0 + episodes_per_file, len(eps))))
+        file_index = f0 // episodes_per_file
+        rows = _data_rows(eps, group, index, fps, cameras, depth)
+        path = root / info["data_path"].format(chunk_index=0, file_index=file_index)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        pq.write_table(pa.table(rows), path)
+        video_start = 0.0
+        for e in group:
+            L = lengths[e]
+            row = {"episode_index": e, "tasks": ["synthetic"], "length": L, "data/chunk_index": 0,
+                   "data/file_index": file_index, "dataset_from_index": index, "dataset_to_index": index + L}
+            for key in _video_keys(cameras, depth):
+                row.update({f"videos/{key}/chunk_index": 0, f"videos/{key}/file_index": file_index,
+                            f"videos/{key}/from_timestamp": video_start,
+                            f"videos/{key}/to_timestamp": video_start + L / fps})
+            ep_rows.append(row)
+            index += L
+            video_start += L / fps
+        for key, gray in _video_keys(cameras, depth).items():
+            cam = key.split(".")[-1]
+            src = "depth_mm" if gray else "images"
+            _write_video(root / info["video_path"].format(video_key=key, chunk_index=0, file_index=file_index),
+                         np.concatenate([eps[e][src][cam] for e in group]), fps, gray)
+    meta = root / "meta"
+    (meta / "episodes" / "chunk-000").mkdir(parents=True, exist_ok=True)
+    pq.write_table(pa.Table.from_pylist(ep_rows), meta / "episodes" / "chunk-000" / "file-000.parquet")
+    pq.write_table(pa.table({"task_index": [0], "task": ["synthetic"]}), meta / "tasks.parquet")
+    (meta / "info.json").write_text(json.dumps(info, indent=2))
+    return eps
+
+
+def _video_keys(cameras, depth) -> dict[str, bool]:
+    """Video feature key -> is it a gray16 depth map."""
+    keys = {f"{IMAGE_PREFIX}{c}": False for c in cameras}
+    if depth == "video":
+        keys.update({f"{DEPTH_PREFIX}{c}": True for c in cameras})
+    return keys
+
+
+def _data_rows(eps, group, index0, fps, cameras, depth) -> dict[str, pa.Array]:
+    cat = lambda f: np.concatenate([f(eps[e]) for e in group])  # noqa: E731
+    n = sum(len(eps[e]["action"]) for e in group)
+    rows = {
+        ACTION: _list_array(cat(lambda ep: ep["action"])),
+        STATE: _list_array(cat(lambda ep: ep["state"])),
+        "timestamp": pa.array(cat(lambda ep: np.arange(len(ep["action"]), dtype=np.float32) / fps)),
+        "frame_index": pa.array(cat(lambda ep: np.arange(len(ep["action"])))),
+        "episode_index": pa.array(np.concatenate([np.full(len(eps[e]["action"]), e) for e in group])),
+        "index": pa.array(np.arange(index0, index0 + n)),
+        "task_index": pa.array(np.zeros(n, dtype=np.int64)),
+    }
+    if depth is not None:
+        for c in cameras:
+            rows[f"{K_PREFIX}{c}"] = _list_array(cat(lambda ep: ep["intrinsics"][c]))
+            rows[f"{POSE_PREFIX}{c}"] = _list_array(cat(lambda ep: ep["cam_to_base"][c]))
+            if depth == "array":
+                rows[f"{DEPTH_PREFIX}{c}"] = _list_array(cat(lambda ep: ep["depth_mm"][c]))
+    return rows
+
+
+def _synthetic_info(n_eps, n_frames, A, S, cameras, size, fps, depth, robot_type) -> dict:
+    def video(channels, is_depth):
+        return {"dtype": "video", "shape": [size, size, channels], "names": ["height", "width", "channels"],
+                "info": {"video.height": size, "video.width": size, "video.fps": fps, "video.channels": channels,
+                         "video.codec": "ffv1" if is_depth else "h264",
+                         "video.pix_fmt": "gray16le" if is_depth else "rgb24",
+                         "video.is_depth_map": is_depth, "has_audio": False}}
+    features = {ACTION: {"dtype": "float32", "shape": [A], "names": None},
+                STATE: {"dtype": "float32", "shape": [S], "names": None}}
+    features.update({f"{IMAGE_PREFIX}{c}": video(3, False) for c in cameras})
+    if depth is not None:
+        for c in cameras:
+            features[f"{K_PREFIX}{c}"] = {"dtype": "float32", "shape": [3, 3], "names": None}
+            features[f"{POSE_PREFIX}{c}"] = {"dtype": "float32", "shape": [4, 4], "names": None}
+            features[f"{DEPTH_PREFIX}{c}"] = (video(1, True) if depth == "video" else
+                                              {"dtype": "uint16", "shape": [size, size], "names": None})
+    for key, dtype in (("timestamp", "float32"), ("frame_index", "int64"), ("episode_index", "int64"),
+                       ("index", "int64"), ("task_index", "int64")):
+        features[key] = {"dtype": dtype, "shape": [1], "names": None}
+    return {"codebase_version": "v3.0", "robot_type": robot_type, "total_episodes": n_eps,
+            "total_frames": n_frames, "total_tasks": 1, "chunks_size": 1000, "data_files_size_in_mb": 100,
+            "video_files_size_in_mb": 200, "fps": fps, "splits": {"train": f"0:{n_eps}"},
+            "data_path": "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet",
+            "video_path": "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4",
+            "features": features}

@@ -1,0 +1,1 @@
+"""Serving a trained policy to a robot: WebSocket + msgpack server, wire format and helpers."""
