@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from types import SimpleNamespace
 
 import h5py
 import numpy as np
@@ -71,6 +72,13 @@ def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, ca
         path.with_suffix(".json").write_text(json.dumps({"env_info": {"env_id": "Synthetic-v0"},
                                                          "episodes": episodes}))
     return path
+
+
+@pytest.fixture
+def synth() -> SimpleNamespace:
+    """This module's helpers, for tests (a fixture, since importing ``conftest`` by name is ambiguous)."""
+    return SimpleNamespace(write=write_demo_h5, intrinsic=intrinsic, extrinsic=look_forward_extrinsic,
+                           action_value=action_value, cams=CAMS)
 
 
 @pytest.fixture

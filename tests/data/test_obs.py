@@ -7,21 +7,19 @@ import torch
 from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs, is_privileged
 from incom.data.pointcloud import backproject
 
-from conftest import intrinsic, look_forward_extrinsic
-
 IMG = 32
 
 
-def raw_obs(base=(1.0, 2.0, math.pi / 2), cam_offset=0.5, depth_mm=2000, batch=False, torch_in=False):
+def raw_obs(synth, base=(1.0, 2.0, math.pi / 2), cam_offset=0.5, depth_mm=2000, batch=False, torch_in=False):
     """Base at (x, y, yaw); both cameras 1 m up, ``cam_offset`` ahead of the base, looking along its heading."""
     x, y, yaw = base
     qpos = np.zeros(15, np.float32)
     qpos[:3] = base
     cam_pos = np.array([x + cam_offset * math.cos(yaw), y + cam_offset * math.sin(yaw), 1.0])
     rng = np.random.default_rng(0)
-    cam = lambda: {"rgb": rng.integers(0, 256, (IMG, IMG, 3), dtype=np.uint8),  # noqa: E731
+    cam = lambda: {"rgb": rng.integers(0, 256, (IMG, IMG, 3), dtype=np.uint8),
                    "depth": np.full((IMG, IMG, 1), depth_mm, np.int16)}
-    par = lambda: {"intrinsic_cv": intrinsic(IMG), "extrinsic_cv": look_forward_extrinsic(cam_pos, yaw),  # noqa
+    par = lambda: {"intrinsic_cv": synth.intrinsic(IMG), "extrinsic_cv": synth.extrinsic(cam_pos, yaw),
                    "cam2world_gl": np.eye(4)}
     raw = {"agent": {"qpos": qpos, "qvel": np.arange(15, dtype=np.float32)},
            "extra": {"tcp_pose_wrt_base": np.arange(7, dtype=np.float32) + 100,
@@ -37,9 +35,9 @@ def raw_obs(base=(1.0, 2.0, math.pi / 2), cam_offset=0.5, depth_mm=2000, batch=F
     return wrap(raw)
 
 
-def test_cam_to_base_geometry_sees_known_point():
+def test_cam_to_base_geometry_sees_known_point(synth):
     # Base at (1, 2) facing world +y; camera 0.5 m ahead, 1 m up; a wall 2 m in front of the camera.
-    out = convert_obs(raw_obs(), n_points=4096)
+    out = convert_obs(raw_obs(synth), n_points=4096)
     expected = np.array([[0, 0, 1, 0.5], [-1, 0, 0, 0], [0, -1, 0, 1.0], [0, 0, 0, 1]], np.float32)
     np.testing.assert_allclose(out["cam_to_base"][0], expected, atol=1e-6)
     pts = out["point_cloud"][out["point_mask"]]
@@ -51,8 +49,8 @@ def test_cam_to_base_geometry_sees_known_point():
     assert out["depth"].dtype == np.float32 and out["depth"][0, 0, 0] == pytest.approx(2.0)
 
 
-def test_privileged_extras_never_reach_proprio():
-    raw = raw_obs()
+def test_privileged_extras_never_reach_proprio(synth):
+    raw = raw_obs(synth)
     out = convert_obs(raw)
     expected = np.concatenate([raw["agent"]["qpos"], raw["agent"]["qvel"], raw["extra"]["tcp_pose_wrt_base"]])
     np.testing.assert_array_equal(out["proprio"], expected.astype(np.float32))
@@ -63,18 +61,18 @@ def test_privileged_extras_never_reach_proprio():
     assert is_privileged("cube_pose") and is_privileged("target_pos") and not is_privileged("tcp_pose_wrt_base")
 
 
-def test_torch_batched_input_matches_numpy():
-    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
-    a = convert_obs(raw_obs(), generator=g(), n_points=256)
-    b = convert_obs(raw_obs(batch=True, torch_in=True), generator=g(), n_points=256)
+def test_torch_batched_input_matches_numpy(synth):
+    g = lambda: torch.Generator().manual_seed(3)
+    a = convert_obs(raw_obs(synth), generator=g(), n_points=256)
+    b = convert_obs(raw_obs(synth, batch=True, torch_in=True), generator=g(), n_points=256)
     assert a.keys() == b.keys()
     for k in a:
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
     assert a["images"].shape == (2, 3, IMG, IMG) and a["images"].dtype == np.uint8
 
 
-def test_point_subset_deterministic_given_generator():
-    raw = raw_obs()
+def test_point_subset_deterministic_given_generator(synth):
+    raw = raw_obs(synth)
     a = convert_obs(raw, n_points=100, generator=torch.Generator().manual_seed(1))
     b = convert_obs(raw, n_points=100, generator=torch.Generator().manual_seed(1))
     c = convert_obs(raw, n_points=100, generator=torch.Generator().manual_seed(2))
@@ -82,16 +80,16 @@ def test_point_subset_deterministic_given_generator():
     assert not np.array_equal(a["point_rgb"], c["point_rgb"])
 
 
-def test_invalid_depth_is_zero_and_not_a_point():
-    raw = raw_obs(depth_mm=-5)
+def test_invalid_depth_is_zero_and_not_a_point(synth):
+    raw = raw_obs(synth, depth_mm=-5)
     raw["sensor_data"]["fetch_hand"]["depth"][:] = 1000
     out = convert_obs(raw, n_points=4096)
     assert (out["depth"][0] == 0).all()
     assert out["point_mask"].sum() == IMG * IMG
 
 
-def test_missing_camera_names_it_and_the_present_ones():
-    raw = raw_obs()
+def test_missing_camera_names_it_and_the_present_ones(synth):
+    raw = raw_obs(synth)
     del raw["sensor_data"]["fetch_hand"]
     with pytest.raises(ValueError, match=r"fetch_hand.*fetch_head"):
         convert_obs(raw)

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 from torch.utils.data import Dataset
 
@@ -25,8 +25,8 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("make_dataset needs at least one path")
-    kwargs = dict(history=config.history, horizon=config.horizon, cameras=tuple(config.cameras),
-                  n_points=getattr(config, "n_points", 1024), seed=getattr(config, "seed", 0)) | kwargs
+    kwargs = {"history": config.history, "horizon": config.horizon, "cameras": tuple(config.cameras),
+              "n_points": getattr(config, "n_points", 1024), "seed": getattr(config, "seed", 0), **kwargs}
     lerobot = [p for p in paths if _is_lerobot(p)]
     if lerobot and len(lerobot) != len(paths):
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos in one dataset")
@@ -36,5 +36,12 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
     return ManiSkillH5Dataset(find_h5_files(paths), **kwargs)
 
 
-__all__ = ["ManiSkillH5Dataset", "make_dataset", "convert_obs", "PRIVILEGED_EXTRA_KEYS", "find_h5_files",
-           "load_stats", "save_stats"]
+__all__ = [
+    "PRIVILEGED_EXTRA_KEYS",
+    "ManiSkillH5Dataset",
+    "convert_obs",
+    "find_h5_files",
+    "load_stats",
+    "make_dataset",
+    "save_stats",
+]

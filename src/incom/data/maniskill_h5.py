@@ -16,9 +16,9 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import h5py
 import numpy as np
@@ -72,7 +72,7 @@ def _read_sidecar(path: Path) -> dict[str, dict] | None:
 
 
 def _traj_keys(h5: h5py.File, path: Path) -> list[str]:
-    keys = [k for k in h5.keys() if k.startswith("traj_") and k[5:].isdigit()]
+    keys = [k for k in h5 if k.startswith("traj_") and k[5:].isdigit()]
     if not keys:
         raise ValueError(f"{path}: no traj_<k> groups, not a ManiSkill trajectory file "
                          f"(top-level keys: {sorted(h5.keys())[:10]})")
@@ -98,7 +98,7 @@ def _extra_paths(group: h5py.Group | None, prefix: str = "") -> list[tuple[str, 
 def _dataset(g: h5py.Group, name: str, where: str) -> h5py.Dataset:
     item = g.get(name)
     if not isinstance(item, h5py.Dataset):
-        raise ValueError(f"{where}: missing dataset {name!r}")
+        raise ValueError(f"{where}: missing dataset {name!r}")  # noqa: TRY004 - a file-layout error
     return item
 
 
@@ -167,7 +167,8 @@ class ManiSkillH5Dataset(Dataset):
                              f"{self.min_episode_length}")
         obs = g.get("obs")
         if not isinstance(obs, h5py.Group):
-            raise ValueError(f"{where}: missing group 'obs' (need obs_mode rgb+depth, got keys {sorted(g.keys())})")
+            raise ValueError(  # noqa: TRY004 - a file-layout error
+                f"{where}: missing group 'obs' (need obs_mode rgb+depth, got keys {sorted(g.keys())})")
         layout = {"action_dim": actions.shape[1]}
         steps = {}
         for name in ("agent/qpos", "agent/qvel"):

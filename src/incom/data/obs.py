@@ -6,7 +6,8 @@ exactly the same conversion. Privileged object/goal state in ``extra`` never rea
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 import torch

@@ -6,7 +6,7 @@ history actions t-H..t-1 and the target actions t..t+Tp-1.
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
