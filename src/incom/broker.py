@@ -2,7 +2,7 @@
 
 Rule: with ``r`` actions of the current chunk left, a request for the next chunk is sent as soon as
 ``r <= ceil(latency * control_hz) + margin``, where ``latency`` is a running estimate (EMA of measured round
-trips, seeded by ``latency_s``). The new chunk was computed from the observation at request time, so when it
+trips as seen at control ticks, seeded by ``latency_s``). The new chunk was computed from the observation at request time, so when it
 arrives the ``k`` actions executed since then are skipped (chunk[k:] starts now). If the current chunk runs out
 before the reply, the broker blocks (a counted stall). Requests carry the actions executed since the previous
 request, for the server's history.
@@ -51,7 +51,7 @@ class ActionChunkBroker:
     @property
     def lead_steps(self) -> int:
         """Request the next chunk when this many (or fewer) actions of the current one are left."""
-        return math.ceil(self.latency_s * self.control_hz) + self.margin_steps
+        return math.ceil(self.latency_s * self.control_hz - 1e-6) + self.margin_steps  # 1e-6: float round-off
 
     @property
     def remaining(self) -> int:

@@ -16,7 +16,8 @@ class PolicyClient:
     """One connection = one action history on the server. Not thread-safe: use one client per thread."""
 
     def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float = 30.0):
-        self._ws = connect(f"ws://{host}:{port}", max_size=None, compression=None, open_timeout=timeout)
+        # __enter__ gives the connection itself (websockets >= 16 warns when connect() is used bare).
+        self._ws = connect(f"ws://{host}:{port}", max_size=None, compression=None, open_timeout=timeout).__enter__()
         self.timeout = timeout
         self.metadata: dict = unpackb(self._ws.recv(timeout))
         if self.metadata.get("type") != "metadata":

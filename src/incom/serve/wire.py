@@ -21,6 +21,10 @@ def _encode(obj):
     raise TypeError(f"cannot serialise {type(obj).__name__}")
 
 
+class _ArrayError(ValueError):
+    """A well-formed msgpack frame holding a bad ndarray map."""
+
+
 def _decode(obj: dict):
     if b"__ndarray__" in obj or "__ndarray__" in obj:
         get = (lambda k: obj[k.encode()]) if b"__ndarray__" in obj else (lambda k: obj[k])
@@ -30,7 +34,7 @@ def _decode(obj: dict):
                 raise ValueError(f"refusing array of dtype {dtype}")
             return np.frombuffer(get("data"), dtype=dtype).reshape(get("shape"))
         except (KeyError, TypeError, ValueError) as e:
-            raise ValueError(f"malformed ndarray in message: {e}") from e
+            raise _ArrayError(f"malformed ndarray in message: {e}") from e
     return obj
 
 
@@ -42,7 +46,7 @@ def unpackb(data: bytes):
     """Decode one message; raises ValueError on anything malformed (never another exception type)."""
     try:
         return msgpack.unpackb(data, object_hook=_decode, raw=False, strict_map_key=False)
-    except ValueError:
+    except _ArrayError:
         raise
     except Exception as e:  # msgpack raises ExtraData, FormatError, StackError, TypeError...
         raise ValueError(f"malformed msgpack frame: {type(e).__name__}: {e}") from e

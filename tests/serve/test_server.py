@@ -1,0 +1,151 @@
+import os
+import signal
+import subprocess
+import sys
+import threading
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import CAMERAS, IMG, N_POINTS, make_obs
+
+from incom.client import PolicyClient, PolicyError
+from incom.history import ActionHistory
+from incom.serve.obs import build_batch
+from incom.serve.server import resolve_policy_dir
+
+
+def expected(policy, obs, executed) -> np.ndarray:
+    """What the policy returns for ``obs`` with the given executed-action history (direct call, no server)."""
+    h = ActionHistory(policy.config.history, policy.config.action_dim)
+    if len(executed):
+        h.extend(np.concatenate(executed))
+    batch = build_batch(obs, h, CAMERAS, n_points=N_POINTS, needs_points=True)
+    with torch.inference_mode():
+        return policy.predict_action_chunk(batch)[0].numpy()
+
+
+def test_round_trip_metadata_actions_and_healthz(server, policy):
+    with PolicyClient("127.0.0.1", server.port) as c:
+        meta = c.metadata
+        assert meta["layout"]["name"] == "fetch" and meta["horizon"] == 4 and meta["history"] == 3
+        assert meta["cameras"] == list(CAMERAS) and len(meta["normalizer"]["action_low"]) == 13
+        obs = make_obs()
+        reply = c.infer(obs)
+        assert reply["actions"].shape == (4, 13) and reply["actions"].dtype == np.float32
+        assert reply["server_timing"]["infer_ms"] > 0
+        np.testing.assert_allclose(reply["actions"], expected(policy, obs, []), rtol=1e-6, atol=1e-6)
+    body = urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=5).read()
+    assert body == b"ok\n"
+
+
+def _bad_requests():
+    good = make_obs()
+    nan = dict(good, proprio=np.full_like(good["proprio"], np.nan))
+    cams = {"fetch_head": good["images"][0]}
+    return [
+        (b"\x00not msgpack\xc1", "malformed msgpack"),
+        ("a text frame", "text frame"),
+        ([1, 2, 3], "must be a map"),
+        (dict(good, proprio=np.zeros(3, np.float32)), "proprio"),
+        (nan, "NaN"),
+        (dict(good, images=cams), "missing camera"),
+        (dict(good, images=good["images"][:1]), "images"),
+        (dict(good, bogus=np.zeros(1)), "unknown field"),
+        (dict(good, action_history=np.zeros((3, 13), np.float32)), "server keeps the history"),
+        (dict(good, executed_actions=np.zeros((2, 5), np.float32)), "executed actions"),
+        ({k: v for k, v in good.items() if k != "point_cloud"}, "point_cloud"),
+    ]
+
+
+def test_bad_frames_get_named_errors_and_the_connection_survives(server, policy):
+    from incom.serve.wire import packb
+    with PolicyClient("127.0.0.1", server.port) as c:
+        for msg, needle in _bad_requests():
+            frame = msg if isinstance(msg, (bytes, str)) else packb(msg)
+            reply = c.send_raw(frame)
+            assert "error" in reply and needle in reply["error"], (needle, reply)
+        # Same connection still serves, and no bad request leaked into its history.
+        np.testing.assert_allclose(c.infer(make_obs())["actions"], expected(policy, make_obs(), []), atol=1e-6)
+    with PolicyClient("127.0.0.1", server.port) as c2:
+        assert c2.infer(make_obs())["actions"].shape == (4, 13)
+
+
+def test_two_concurrent_clients_keep_separate_histories(server, policy):
+    rounds, results, errors = 4, {}, []
+    barrier = threading.Barrier(2)
+
+    def run(name: str, value: float):
+        try:
+            with PolicyClient("127.0.0.1", server.port) as c:
+                executed, out = [], []
+                for r in range(rounds):
+                    barrier.wait(10)
+                    ex = np.full((r + 1, 13), value * (r + 1), np.float32)
+                    out.append(c.infer(make_obs(r), executed_actions=ex)["actions"])
+                    executed.append(ex)
+                results[name] = (out, executed)
+        except Exception as e:  # surfaced in the main thread
+            errors.append(e)
+
+    threads = [threading.Thread(target=run, args=a) for a in (("a", 1.0), ("b", -2.0))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    assert not errors, errors
+    for name in ("a", "b"):
+        out, executed = results[name]
+        for r in range(rounds):
+            np.testing.assert_allclose(out[r], expected(policy, make_obs(r), executed[: r + 1]), atol=1e-5)
+    assert not np.allclose(results["a"][0][-1], results["b"][0][-1])
+
+
+def test_reset_clears_history_and_depth_is_fused_into_points(server, policy):
+    rng = np.random.default_rng(1)
+    from incom.testing import camera_rig
+    K, pose = camera_rig(1, len(CAMERAS), IMG, IMG)
+    obs = make_obs()
+    del obs["point_cloud"]
+    obs.update(depth={c: rng.uniform(0.5, 2, (IMG, IMG)).astype(np.float32) for c in CAMERAS},
+               intrinsics=K[0].numpy(), cam_to_base=pose[0].numpy())
+    with PolicyClient("127.0.0.1", server.port) as c:
+        first = c.infer(obs)["actions"]
+        moved = c.infer(obs, executed_actions=np.ones((2, 13), np.float32))["actions"]
+        np.testing.assert_allclose(moved - first, 2.0, atol=1e-5)  # stub adds the history sum
+        c.reset()
+        np.testing.assert_allclose(c.infer(obs)["actions"], first, atol=1e-6)
+
+
+def test_resolve_policy_dir_accepts_run_and_policy_dirs(tmp_path, policy):
+    pol = policy.save(tmp_path / "run" / "checkpoints" / "step_0000005" / "policy")
+    (tmp_path / "run" / "checkpoints" / "last").symlink_to("step_0000005")
+    assert resolve_policy_dir(tmp_path / "run") == tmp_path / "run/checkpoints/last/policy"
+    assert resolve_policy_dir(pol) == pol
+    with pytest.raises(ValueError, match="neither a policy dir"):
+        resolve_policy_dir(tmp_path)
+
+
+def test_cli_serves_and_stops_cleanly_on_sigterm(tmp_path, policy):
+    policy.save(tmp_path / "policy")
+    here = Path(__file__).parent
+    code = ("import sys; sys.path.insert(0, %r); import stub_policy; from incom.cli import main; "
+            "sys.exit(main(['serve', '--run', %r, '--port', '0', '--device', 'cpu']))") % (str(here), str(tmp_path))
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
+    try:
+        line = proc.stdout.readline()
+        assert line.startswith("ready ws://"), (line, proc.stderr.read() if proc.poll() is not None else "")
+        port = int(line.strip().rsplit(":", 1)[1])
+        with PolicyClient("127.0.0.1", port) as c:
+            assert c.infer(make_obs())["actions"].shape == (4, 13)
+            with pytest.raises(PolicyError, match="proprio"):
+                c.infer(dict(make_obs(), proprio=np.zeros(2, np.float32)))
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(20) == 0
+        assert "server stopped" in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
