@@ -1,0 +1,235 @@
+"""``incom eval``: the paper's protocol (App. "Evaluation Protocol") — 3 seeds x 189 episodes per task,
+success rate per seed, mean ± std over seeds (population std, ddof=0) — with receding-horizon execution of
+the Tp-step chunk (``--execute`` actions run before re-planning; default: the whole chunk).
+
+Success is "success once": an episode succeeds if ``info["success"]`` is true at any step, and it ends there
+(MS-HAB's subtask metric; nothing after the first success can change it). Episode ``i`` of seed ``s`` resets
+the env with seed ``s * 100000 + i``; the policy's sampling generator uses the same seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from incom.batch import OBS_KEYS
+from incom.history import ActionHistory
+
+SEED_STRIDE = 100_000
+DEFAULT_POINTS = 1024
+_W: dict = {}  # per-worker-process policy + env, set by _init_worker
+
+
+def env_seed(seed: int, episode: int) -> int:
+    return seed * SEED_STRIDE + episode
+
+
+def obs_to_batch(obs: dict, history: ActionHistory, device: torch.device) -> dict:
+    """One env observation (numpy, no batch dim) + the executed-action history -> a batch of size 1."""
+    actions, mask = history.arrays()
+    fields = {k: v for k, v in obs.items() if k in OBS_KEYS}
+    fields.update(action_history=actions, history_mask=mask)
+    batch = {}
+    for key, value in fields.items():
+        t = torch.as_tensor(np.asarray(value))
+        t = t.float() if t.is_floating_point() else t
+        batch[key] = t.unsqueeze(0).to(device)
+    return batch
+
+
+def _round(x, nd: int = 4) -> list:
+    return np.round(np.asarray(x, dtype=np.float64), nd).tolist()
+
+
+def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps: int | None = None,
+                temporal_ensemble: bool = False, video_dir: Path | None = None, task: str = "task") -> dict:
+    """Roll one episode (``max_steps`` None: the env's length); returns its record (success, steps, executed
+    actions, per-step scale weights of the chunk each action came from)."""
+    cfg = policy.config
+    max_steps = max_steps or env.max_episode_steps
+    s = env_seed(seed, episode)
+    obs, info = env.reset(seed=s)
+    policy.reset()
+    history = ActionHistory(cfg.history, cfg.action_dim)
+    gen = torch.Generator(policy.device).manual_seed(s)
+    queue: list[np.ndarray] = []
+    actions, weights, replans, frames = [], [], [], []
+    head = list(env.cameras).index("fetch_head") if "fetch_head" in env.cameras else 0
+    success, step = bool(info.get("success", False)), 0
+    w_chunk = None
+    while not success and step < max_steps:
+        if video_dir is not None:
+            frames.append(np.asarray(obs["images"])[head].transpose(1, 2, 0))
+        batch = obs_to_batch(obs, history, policy.device)
+        if temporal_ensemble:
+            action = policy.select_action(batch)[0].cpu().numpy()
+            w_chunk = getattr(policy, "last_scale_weights", None)
+        else:
+            if not queue:
+                chunk = policy.predict_action_chunk(batch, generator=gen)[0].cpu().numpy()
+                queue, w_chunk = list(chunk[:execute]), getattr(policy, "last_scale_weights", None)
+                replans.append(step)
+            action = queue.pop(0)
+        obs, _, terminated, truncated, info = env.step(action)
+        history.extend(action)
+        actions.append(action)
+        if w_chunk is not None:
+            weights.append(_round(w_chunk[0].float().cpu()))
+        success, step = bool(info.get("success", False)), step + 1
+        if terminated or truncated:
+            break
+    record = {"seed": seed, "episode": episode, "env_seed": s, "success": success, "steps": step,
+              "replan_steps": replans, "actions": _round(actions)}
+    if weights:
+        record["scale_weights"] = weights
+    if video_dir is not None and frames:
+        record["video"] = str(write_video(frames, Path(video_dir) / f"{task}_s{seed}_e{episode:04d}.mp4"))
+    return record
+
+
+def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
+    """(H, W, 3) uint8 frames -> an H.264 mp4 (even sizes are padded in)."""
+    import av
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    H, W = h + h % 2, w + w % 2
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
+        for f in frames:
+            padded = np.zeros((H, W, 3), np.uint8)
+            padded[:h, :w] = f
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(padded, format="rgb24")))
+        container.mux(stream.encode())
+    return path
+
+
+def policy_points(config) -> int:
+    """The point count the policy was trained with (``points.n_points`` or ``n_points``), else 1024."""
+    nested = getattr(getattr(config, "points", None), "n_points", None)
+    return int(nested or getattr(config, "n_points", DEFAULT_POINTS))
+
+
+def _default_make_env():
+    from incom import envs
+    if not hasattr(envs, "make"):
+        raise ValueError("incom.envs.make is not available in this install")
+    return envs.make
+
+
+def _init_worker(policy_dir: str, task: str, n_points: int, make_env, device: str, threads: int) -> None:
+    from incom.policies.base import Policy
+    torch.set_num_threads(threads)
+    _W["env"] = make_env(task, seed=0, n_points=n_points)  # first: a plugin env factory may register policies
+    _W["policy"] = Policy.load(policy_dir, map_location=device)
+
+
+def _worker_episode(seed: int, episode: int, opts: dict) -> dict:
+    return run_episode(_W["policy"], _W["env"], seed, episode, **opts)
+
+
+def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int):
+    """Yield episode records, in one process (reusing one env) or ``workers`` spawned processes."""
+    if workers <= 1:
+        env = make_env(task, seed=0, n_points=n_points)
+        for seed, i in jobs:
+            yield run_episode(policy, env, seed, i, **opts)
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    # spawn: a forked SAPIEN/Vulkan context is not safe to reuse in the child.
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=(str(policy_dir), task, n_points, make_env, str(policy.device), threads)) as ex:
+        futures = [ex.submit(_worker_episode, s, i, opts) for s, i in jobs]
+        for f in as_completed(futures):
+            yield f.result()
+
+
+def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute: int | None = None,
+             max_steps: int | None = None, temporal_ensemble: bool = False, video_dir: Path | None = None,
+             n_points: int | None = None, workers: int = 1, make_env=None, policy_dir: Path | None = None) -> dict:
+    """Run the protocol; returns the result dict (without ``command``/``run``). ``workers > 1`` needs
+    ``policy_dir`` (each process loads its own copy) and a picklable ``make_env``."""
+    from tqdm import tqdm
+    make_env = make_env or _default_make_env()
+    execute = execute or policy.config.horizon
+    if not 1 <= execute <= policy.config.horizon:
+        raise ValueError(f"--execute {execute} must be in [1, Tp={policy.config.horizon}]")
+    if temporal_ensemble and not hasattr(policy, "select_action"):
+        raise ValueError(f"--temporal-ensemble: policy {policy.name!r} has no select_action")
+    if workers > 1 and policy_dir is None:
+        raise ValueError("workers > 1 needs policy_dir")
+    n_points = n_points or policy_points(policy.config)
+    t0 = time.perf_counter()
+    opts = {"execute": execute, "max_steps": max_steps, "temporal_ensemble": temporal_ensemble,
+            "video_dir": video_dir, "task": task}
+    jobs = [(s, i) for s in seeds for i in range(episodes)]
+    records = []
+    bar = tqdm(total=len(jobs), desc=f"eval {task}", dynamic_ncols=True)
+    for rec in _episodes(jobs, policy.eval(), policy_dir, task, n_points, make_env, opts, workers):
+        records.append(rec)
+        bar.update(1)
+        bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.3f}")
+    bar.close()
+    records.sort(key=lambda r: (r["seed"], r["episode"]))
+    rates = {str(s): float(np.mean([r["success"] for r in records if r["seed"] == s])) for s in seeds}
+    values = np.array(list(rates.values()))
+    return {"task": task, "policy": policy.name, "episodes_per_seed": episodes, "seeds": rates,
+            "mean": float(values.mean()), "std": float(values.std()), "execute": execute,
+            "max_steps": opts["max_steps"], "temporal_ensemble": temporal_ensemble, "workers": workers,
+            "episodes": records, "wall_s": time.perf_counter() - t0}
+
+
+def markdown_table(result: dict) -> str:
+    seeds = list(result["seeds"])
+    head = "| task | policy | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | episodes/seed |"
+    sep = "|" + "---|" * (len(seeds) + 4)
+    cells = " | ".join(f"{100 * result['seeds'][s]:.1f}" for s in seeds)
+    row = (f"| {result['task']} | {result['policy']} | {cells} | "
+           f"{100 * result['mean']:.1f} ± {100 * result['std']:.1f} | {result['episodes_per_seed']} |")
+    return f"Success rate (%), `{result.get('command', '')}`\n\n{head}\n{sep}\n{row}\n"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--run", required=True, help="run dir (newest checkpoint), checkpoint dir or policy dir")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, default=189, help="episodes per seed")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--out", help="result JSON (default RUN/eval/TASK.json); the .md table goes next to it")
+    p.add_argument("--video", help="write head-camera mp4s here")
+    p.add_argument("--execute", type=int, default=None, help="actions run per chunk before re-planning (default Tp)")
+    p.add_argument("--max-steps", type=int, default=None, help="override the env's episode length")
+    p.add_argument("--temporal-ensemble", action="store_true", help="use the policy's select_action (ACT)")
+    p.add_argument("--n-points", type=int, default=None, help="default: the policy config's")
+    p.add_argument("--workers", type=int, default=1, help="parallel env processes")
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+
+
+def main(args: argparse.Namespace) -> int:
+    from incom.checkpoint import latest_policy_dir
+    from incom.policies.base import Policy
+    if args.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    policy_dir = latest_policy_dir(args.run)
+    policy = Policy.load(policy_dir, map_location=args.device)
+    result = evaluate(policy, args.task, seeds=args.seeds, episodes=args.episodes, execute=args.execute,
+                      max_steps=args.max_steps, temporal_ensemble=args.temporal_ensemble,
+                      video_dir=Path(args.video) if args.video else None, n_points=args.n_points,
+                      workers=args.workers, policy_dir=policy_dir)
+    result.update(run=str(args.run), policy_dir=str(policy_dir), command=shlex.join(sys.argv))
+    out = Path(args.out) if args.out else Path(args.run) / "eval" / f"{args.task}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=1))
+    out.with_suffix(".md").write_text(markdown_table(result))
+    print(f"{args.task}: {100 * result['mean']:.1f} ± {100 * result['std']:.1f} % over seeds {args.seeds} "
+          f"({args.episodes} episodes each) -> {out}")
+    return 0

@@ -1,0 +1,308 @@
+"""``incom train``: the paper's training protocol on demo folders, through HF ``accelerate`` (CPU, GPUs, AMP).
+
+Defaults follow the paper (App. Table "Training hyperparameters"): Adam, lr 1e-4, 1000 warm-up steps, cosine
+decay over the run, batch 64, 100k steps. The loss weights (lambda_scale/align/ent) live in the policy config.
+Gradient clipping at norm 1.0 is our choice (the paper does not say). ``--resume`` continues from the newest
+checkpoint with the same weights, optimiser, scheduler, EMA, RNG and data position, so a killed and resumed run
+ends bit-identical to an uninterrupted one (CPU, DataLoader ``num_workers=0``; with workers the batches are the
+same but per-item random augmentation inside worker processes is re-seeded at each resume).
+
+Multi-GPU: ``accelerate launch -m incom train ...``; ``--batch-size`` is the global batch, split over processes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch.utils.data import DataLoader, Sampler
+
+from incom.batch import batch_to
+from incom.checkpoint import latest_checkpoint, load_trainer_state, rng_state, save_checkpoint, set_rng_state
+
+PAPER_WARMUP = 1000
+# Settings that may change on --resume; every other one must match the run's train_config.json.
+RESUME_MUTABLE = {"steps", "save_every", "keep", "log_every", "num_workers", "resume", "mixed_precision"}
+SCALE_NAMES = ("w_S", "w_M", "w_D")
+
+
+class ResumableBatchSampler(Sampler):
+    """Endless batches of indices: epoch ``e`` is a permutation drawn from ``(seed, e)``, global step ``k`` takes
+    slice ``k mod batches_per_epoch`` of it, and each process its own part, so the position is the step alone."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, start_step: int = 0, rank: int = 0, world: int = 1):
+        if batch_size % world:
+            raise ValueError(f"--batch-size {batch_size} is not divisible by the {world} processes")
+        if n < batch_size:
+            raise ValueError(f"dataset has {n} samples, fewer than --batch-size {batch_size}")
+        self.n, self.batch_size, self.seed, self.start_step = n, batch_size, seed, start_step
+        self.rank, self.world = rank, world
+        self.per_epoch = n // batch_size  # drop the ragged tail so every step sees a full batch
+
+    def batch_at(self, step: int) -> list[int]:
+        epoch, i = divmod(step, self.per_epoch)
+        g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
+        order = torch.randperm(self.n, generator=g)[i * self.batch_size:(i + 1) * self.batch_size]
+        part = self.batch_size // self.world
+        return order[self.rank * part:(self.rank + 1) * part].tolist()
+
+    def __iter__(self):
+        step = self.start_step
+        while True:
+            yield self.batch_at(step)
+            step += 1
+
+
+def build_scheduler(optimizer: torch.optim.Optimizer, steps: int, warmup: int = PAPER_WARMUP):
+    """HF cosine-with-warm-up over ``steps``; a run shorter than the warm-up gets 10% of its steps as warm-up."""
+    from transformers import get_cosine_schedule_with_warmup
+    if steps < warmup:
+        print(f"incom train: --steps {steps} < warm-up {warmup}; using warm-up {int(0.1 * steps)} (10% of steps)",
+              file=sys.stderr)
+        warmup = int(0.1 * steps)
+    return get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=warmup, num_training_steps=steps)
+
+
+def _parse_overrides(items: list[str]) -> dict:
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw  # bare strings need no JSON quotes
+    return out
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--data", nargs="+", help="demo folder(s); several train one multi-task policy")
+    p.add_argument("--out", required=True, help="run dir (checkpoints/, tb/, train_config.json)")
+    p.add_argument("--preset", choices=("tiny", "paper"), default="paper")
+    p.add_argument("--policy", default="incom", help="registered policy name")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="policy config override, dotted keys, JSON values (repeatable)")
+    p.add_argument("--steps", type=int, default=100_000)
+    p.add_argument("--batch-size", type=int, default=64, help="global batch (all processes together)")
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--warmup", type=int, default=PAPER_WARMUP)
+    p.add_argument("--grad-clip", type=float, default=1.0, help="max gradient norm; 0 disables")
+    p.add_argument("--ema", type=float, default=None, help="EMA decay (e.g. 0.999); saved weights are the EMA")
+    p.add_argument("--save-every", type=int, default=5000)
+    p.add_argument("--keep", type=int, default=3, help="keep the newest K checkpoints")
+    p.add_argument("--log-every", type=int, default=10)
+    p.add_argument("--num-workers", type=int, default=2)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), default=None,
+                   help="default: whatever `accelerate launch` / its config says")
+    p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
+
+
+def _config_of(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in vars(args).items() if not k.startswith("_") and k != "command"}
+
+
+def _resolve_resume(args: argparse.Namespace) -> argparse.Namespace:
+    """On --resume the saved train_config.json wins; a flag given with a different value is an error."""
+    path = Path(args.out) / "train_config.json"
+    if not args.resume or not path.is_file():
+        return args
+    saved = json.loads(path.read_text())["args"]
+    defaults = argparse.ArgumentParser()
+    add_arguments(defaults)
+    merged = dict(vars(args))
+    for key, old in saved.items():
+        new = merged.get(key)
+        if key in RESUME_MUTABLE or new == old:
+            continue
+        if new != defaults.get_default(key):
+            raise ValueError(f"--resume: {path} has {key}={old!r} but the command gives {new!r}")
+        merged[key] = old
+    return argparse.Namespace(**merged)
+
+
+def _build_policy(args, ckpt: Path | None):
+    from incom.policies import make_policy
+    from incom.policies.base import Policy
+    if ckpt is not None:
+        return Policy.load(ckpt / "policy")
+    return make_policy(args.policy, args.preset, **_parse_overrides(args.set))
+
+
+def _build_dataset(args, config):
+    from incom import data
+    if not args.data:
+        raise ValueError("incom train: --data DIR [DIR ...] is required")
+    dataset = data.make_dataset([Path(d) for d in args.data], config)
+    if not hasattr(dataset, "stats"):
+        raise ValueError(f"dataset from {args.data} has no .stats() for normalisation")
+    return dataset
+
+
+def _scalars(loss: torch.Tensor, logs: dict) -> dict[str, float]:
+    out = {"loss/total": float(loss.detach())}
+    for key, value in logs.items():
+        if isinstance(value, torch.Tensor) and key == "w_t" and value.dim() == 2 and value.shape[1] == 3:
+            out.update({f"scale/{n}": float(m) for n, m in zip(SCALE_NAMES, value.detach().float().mean(0))})
+        elif isinstance(value, (int, float)) or (isinstance(value, torch.Tensor) and value.numel() == 1):
+            out[key] = float(value)
+    return out
+
+
+class _Run:
+    """The live training objects of one process; ``state()`` / ``load()`` are what a checkpoint holds."""
+
+    def __init__(self, args, accelerator, policy, ema, optimizer, scheduler, sampler_meta):
+        self.args, self.acc, self.policy, self.ema = args, accelerator, policy, ema
+        self.optimizer, self.scheduler, self.sampler_meta = optimizer, scheduler, sampler_meta
+
+    def state(self, step: int) -> dict:
+        from accelerate.utils import gather_object
+        scaler = self.acc.scaler
+        return {
+            "step": step,
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(),
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+            # With EMA the policy/ dir holds the averaged weights, so the raw ones travel here.
+            "model": self.acc.unwrap_model(self.policy).state_dict() if self.ema is not None else None,
+            "scaler": scaler.state_dict() if scaler is not None else None,
+            "rng": gather_object([rng_state()]),
+            "sampler": self.sampler_meta,
+            "args": _config_of(self.args),
+        }
+
+    def load(self, state: dict, ckpt: Path) -> None:
+        if state["sampler"] != self.sampler_meta:
+            raise ValueError(f"{ckpt}: data changed since the checkpoint "
+                             f"(saved sampler {state['sampler']}, now {self.sampler_meta})")
+        if (state["ema"] is None) != (self.ema is None):
+            raise ValueError(f"{ckpt}: --ema differs from the checkpoint's")
+        if state["model"] is not None:
+            self.policy.load_state_dict(state["model"])
+        if self.ema is not None:
+            self.ema.load_state_dict(state["ema"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        if state["scaler"] is not None and self.acc.scaler is not None:
+            self.acc.scaler.load_state_dict(state["scaler"])
+
+    def weights_to_save(self):
+        policy = self.acc.unwrap_model(self.policy)
+        if self.ema is None:
+            return policy
+        # AveragedModel averages parameters only; buffers (normaliser, running stats) come from the live model.
+        for mine, live in zip(self.ema.module.buffers(), policy.buffers()):
+            mine.copy_(live)
+        return self.ema.module
+
+
+def _make_ema(policy, decay: float | None):
+    if decay is None:
+        return None
+    if not 0.0 < decay < 1.0:
+        raise ValueError(f"--ema must be in (0, 1), got {decay}")
+    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+    return AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=False)
+
+
+def _write_train_config(args, out: Path) -> None:
+    import shlex
+    payload = {"args": _config_of(args), "command": shlex.join(sys.argv)}
+    tmp = out / ".train_config.json.tmp"
+    tmp.write_text(json.dumps(payload, indent=2, default=str))
+    tmp.replace(out / "train_config.json")
+
+
+def main(args: argparse.Namespace) -> int:
+    from accelerate import Accelerator, DistributedDataParallelKwargs
+    from accelerate.utils import set_seed
+    args = _resolve_resume(args)
+    out = Path(args.out)
+    ckpt = latest_checkpoint(out) if args.resume else None
+    if not args.resume and latest_checkpoint(out) is not None:
+        raise ValueError(f"{out} already has checkpoints; pass --resume or choose a new --out")
+    for flag in ("steps", "save_every", "batch_size", "log_every"):
+        if getattr(args, flag) < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
+    acc = Accelerator(mixed_precision=args.mixed_precision,
+                      kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+    set_seed(args.seed, device_specific=True)
+    state = load_trainer_state(ckpt) if ckpt is not None else None
+    start = state["step"] if state is not None else 0
+    if args.resume:
+        acc.print(f"incom train: resuming {ckpt} at step {start}" if ckpt else
+                  f"incom train: --resume but no checkpoint in {out}; starting fresh")
+    policy = _build_policy(args, ckpt)
+    dataset = _build_dataset(args, policy.config)
+    if state is None:
+        policy.set_normalization(dataset.stats())
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=args.lr)
+    scheduler = build_scheduler(optimizer, args.steps, args.warmup)
+    ema = _make_ema(policy, args.ema)
+    meta = {"seed": args.seed, "n": len(dataset), "batch_size": args.batch_size}
+    run = _Run(args, acc, policy, ema, optimizer, scheduler, meta)
+    if state is not None:
+        run.load(state, ckpt)
+    run.policy, run.optimizer = acc.prepare(policy, optimizer)
+    if acc.is_main_process:
+        out.mkdir(parents=True, exist_ok=True)
+        _write_train_config(args, out)
+    sampler = ResumableBatchSampler(len(dataset), args.batch_size, args.seed, start, acc.process_index,
+                                    acc.num_processes)
+    # A private generator keeps DataLoader's worker-seed draw off the global RNG that resume restores.
+    loader = DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers,
+                        generator=torch.Generator().manual_seed(args.seed * 1_000_003 + start))
+    if state is not None:
+        set_rng_state(state["rng"][acc.process_index])
+    _loop(run, loader, start, out)
+    return 0
+
+
+def _loop(run: _Run, loader: DataLoader, start: int, out: Path) -> None:
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+    args, acc = run.args, run.acc
+    writer = SummaryWriter(str(out / "tb")) if acc.is_main_process else None
+    bar = tqdm(total=args.steps, initial=start, desc="train", disable=not acc.is_main_process, dynamic_ncols=True)
+    run.policy.train()
+    batches, t0, step = iter(loader), time.perf_counter(), start
+    while step < args.steps:
+        batch = batch_to(next(batches), acc.device)
+        loss, logs = run.policy(batch)
+        acc.backward(loss)
+        grad_norm = acc.clip_grad_norm_(run.policy.parameters(), args.grad_clip) if args.grad_clip > 0 else None
+        run.optimizer.step()
+        run.scheduler.step()
+        run.optimizer.zero_grad(set_to_none=True)
+        if run.ema is not None:
+            run.ema.update_parameters(acc.unwrap_model(run.policy))
+        step += 1
+        bar.update(1)
+        if writer is not None and (step % args.log_every == 0 or step == args.steps):
+            scalars = _scalars(loss, logs)
+            scalars["lr"] = run.scheduler.get_last_lr()[0]
+            scalars["perf/steps_per_s"] = (step - start) / (time.perf_counter() - t0)
+            if grad_norm is not None:
+                scalars["grad_norm"] = float(grad_norm)
+            for key, value in scalars.items():
+                writer.add_scalar(key, value, step)
+            bar.set_postfix({k.split("/")[-1]: f"{v:.4g}" for k, v in scalars.items() if k.startswith("loss/")})
+        if step % args.save_every == 0 or step == args.steps:
+            _save(run, step, out)
+    bar.close()
+    if writer is not None:
+        writer.close()
+
+
+def _save(run: _Run, step: int, out: Path) -> None:
+    state = run.state(step)  # every process takes part (gathers RNG states)
+    if run.acc.is_main_process:
+        save_checkpoint(out, step, run.weights_to_save(), state, keep=run.args.keep)
+    run.acc.wait_for_everyone()

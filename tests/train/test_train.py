@@ -1,0 +1,164 @@
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import load_file
+
+import train_fakes
+from incom import checkpoint as ck
+from incom.cli import main as cli_main
+from incom.train import ResumableBatchSampler, build_scheduler
+
+RUNNER = Path(__file__).parent / "train_runner.py"
+TINY = ["--policy", "test_mlp", "--preset", "tiny", "--batch-size", "4", "--num-workers", "0"]
+
+
+@pytest.fixture
+def fakes(monkeypatch):
+    train_fakes.install(monkeypatch)
+    torch.set_num_threads(1)
+
+
+def _lr_at(sched, opt, step):
+    for _ in range(step - sched.last_epoch):
+        opt.step()
+        sched.step()
+    return sched.get_last_lr()[0]
+
+
+def test_paper_schedule_values():
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1e-4)
+    sched = build_scheduler(opt, 100_000, 1000)
+    expect = {0: 0.0, 500: 5e-5, 1000: 1e-4, 50_500: 5e-5, 100_000: 0.0}
+    for step, lr in expect.items():
+        assert _lr_at(sched, opt, step) == pytest.approx(lr, abs=1e-10), step
+
+
+def test_short_run_scales_warmup_to_ten_percent(capsys):
+    opt = torch.optim.Adam([torch.nn.Parameter(torch.zeros(1))], lr=1.0)
+    sched = build_scheduler(opt, 50, 1000)
+    assert "warm-up 5" in capsys.readouterr().err
+    assert _lr_at(sched, opt, 4) == pytest.approx(0.8)
+    assert _lr_at(sched, opt, 5) == pytest.approx(1.0)
+
+
+def test_sampler_epochs_are_permutations_and_resume_by_step():
+    s = ResumableBatchSampler(10, 3, seed=7)
+    epoch0 = sum((s.batch_at(k) for k in range(3)), [])
+    assert len(set(epoch0)) == 9  # no repeats within an epoch, ragged tail dropped
+    assert s.batch_at(3) != s.batch_at(0)  # a new epoch reshuffles
+    it = iter(ResumableBatchSampler(10, 3, seed=7, start_step=5))
+    assert next(it) == s.batch_at(5) and next(it) == s.batch_at(6)
+    ranks = [ResumableBatchSampler(10, 4, 7, rank=r, world=2).batch_at(2) for r in range(2)]
+    assert sorted(ranks[0] + ranks[1]) == sorted(ResumableBatchSampler(10, 4, 7).batch_at(2))
+    with pytest.raises(ValueError, match="fewer than --batch-size"):
+        ResumableBatchSampler(3, 4, 0)
+
+
+def test_checkpoints_atomic_keep_last_and_latest(tmp_path, fakes):
+    policy = train_fakes.MLPPolicy(train_fakes.MLPConfig())
+    for step in (2, 4, 6):
+        ck.save_checkpoint(tmp_path, step, policy, {"step": step}, keep=2)
+    names = [p.name for p in ck.list_checkpoints(tmp_path)]
+    assert names == ["step_0000004", "step_0000006"]
+    (tmp_path / "checkpoints" / ".step_0000008.tmp-x").mkdir()  # an interrupted write is never picked
+    assert ck.latest_checkpoint(tmp_path).name == "step_0000006"
+    (tmp_path / "checkpoints" / "last").write_text("step_0000002\n")  # stale pointer falls back to newest
+    assert ck.latest_checkpoint(tmp_path).name == "step_0000006"
+    assert ck.latest_policy_dir(tmp_path) == tmp_path / "checkpoints" / "step_0000006" / "policy"
+    assert ck.latest_policy_dir(tmp_path / "checkpoints" / "step_0000004").parent.name == "step_0000004"
+    assert ck.load_trainer_state(ck.latest_checkpoint(tmp_path))["step"] == 6
+    with pytest.raises(ValueError, match="neither a saved policy"):
+        ck.latest_policy_dir(tmp_path / "nothing")
+
+
+def test_rng_state_roundtrip():
+    state = ck.rng_state()
+    a = (torch.rand(3), __import__("random").random(), __import__("numpy").random.rand())
+    ck.set_rng_state(state)
+    b = (torch.rand(3), __import__("random").random(), __import__("numpy").random.rand())
+    assert torch.equal(a[0], b[0]) and a[1:] == b[1:]
+
+
+def _tb_tags(run: Path) -> set[str]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+    acc = EventAccumulator(str(run / "tb"))
+    acc.Reload()
+    return set(acc.Tags()["scalars"])
+
+
+def test_cli_train_then_eval_smoke(tmp_path, fakes):
+    data = train_fakes.write_demo_dir(tmp_path / "demos")
+    run = tmp_path / "run"
+    assert cli_main(["train", "--data", str(data), "--out", str(run), "--steps", "20", "--save-every", "10",
+                     "--log-every", "5", *TINY]) == 0
+    ckpt = ck.latest_checkpoint(run)
+    assert ckpt.name == "step_0000020" and (ckpt / "policy" / "model.safetensors").is_file()
+    assert json.loads((run / "train_config.json").read_text())["args"]["steps"] == 20
+    assert {"loss/total", "loss/flow", "loss/scale", "lr", "scale/w_S", "scale/w_M", "scale/w_D"} <= _tb_tags(run)
+    assert cli_main(["eval", "--run", str(run), "--task", "fake_reach", "--episodes", "1", "--seeds", "0",
+                     "--max-steps", "5"]) == 0
+    result = json.loads((run / "eval" / "fake_reach.json").read_text())
+    assert result["episodes"][0]["steps"] <= 5 and result["policy"] == "test_mlp"
+    assert (run / "eval" / "fake_reach.md").read_text().count("| fake_reach |") == 1
+    with pytest.raises(ValueError, match="already has checkpoints"):
+        cli_main(["train", "--data", str(data), "--out", str(run), "--steps", "20", *TINY])
+    with pytest.raises(ValueError, match="lr=0.0001 but the command gives 0.5"):
+        cli_main(["train", "--out", str(run), "--steps", "30", "--resume", "--lr", "0.5", *TINY])
+
+
+def test_multitask_folders_pool_stats(tmp_path, fakes):
+    dirs = [train_fakes.write_demo_dir(tmp_path / f"task{i}", n=8 + 8 * i, seed=i) for i in range(2)]
+    run = tmp_path / "run"
+    cli_main(["train", "--data", *map(str, dirs), "--out", str(run), "--steps", "3", *TINY])
+    cfg = train_fakes.MLPConfig()
+    pooled = torch.cat([train_fakes.SyntheticDemos(d, cfg).items["proprio"] for d in dirs]).mean(0)
+    saved = load_file(str(ck.latest_policy_dir(run) / "model.safetensors"))
+    assert torch.allclose(saved["normalizer.proprio_mean"], pooled, atol=1e-5)
+
+
+def _train(out: Path, data: Path, *extra: str, wait: bool = True):
+    env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="")
+    cmd = [sys.executable, str(RUNNER), "train", "--data", str(data), "--out", str(out), "--steps", "12",
+           "--save-every", "4", "--ema", "0.9", *TINY, *extra]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    if wait:
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == 0, err
+    return proc
+
+
+def _weights(run: Path) -> tuple[dict, dict]:
+    ckpt = ck.latest_checkpoint(run)
+    return load_file(str(ckpt / "policy" / "model.safetensors")), ck.load_trainer_state(ckpt)["model"]
+
+
+def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
+    data = train_fakes.write_demo_dir(tmp_path / "demos", n=20)
+    straight = tmp_path / "straight"
+    ref = _train(straight, data, wait=False)
+    killed = tmp_path / "killed"
+    # Slow steps leave time to kill between the step-8 checkpoint and the end.
+    proc = _train(killed, data, "--set", "sleep_s=0.25", wait=False)
+    deadline = time.time() + 90
+    while not (killed / "checkpoints" / "step_0000008").is_dir():
+        assert proc.poll() is None and time.time() < deadline, "run ended before the step-8 checkpoint"
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert ck.latest_checkpoint(killed).name == "step_0000008"
+    _train(killed, data, "--resume")
+    ref.communicate(timeout=120)
+    assert ck.latest_checkpoint(killed).name == ck.latest_checkpoint(straight).name == "step_0000012"
+    (ema_a, raw_a), (ema_b, raw_b) = _weights(straight), _weights(killed)
+    for key in raw_a:
+        assert torch.equal(raw_a[key], raw_b[key]), key
+    for key in ema_a:
+        assert torch.equal(ema_a[key], ema_b[key]), key
+    assert not torch.equal(ema_a["net.0.weight"], raw_a["net.0.weight"])  # EMA really is a different average

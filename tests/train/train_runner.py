@@ -1,0 +1,15 @@
+"""``python tests/train/train_runner.py train ...``: the incom CLI with the test fakes installed (for subprocesses)."""
+
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+import train_fakes  # noqa: E402
+from incom.cli import main  # noqa: E402
+
+if __name__ == "__main__":
+    torch.set_num_threads(1)
+    train_fakes.install()
+    sys.exit(main(sys.argv[1:]))
