@@ -139,7 +139,7 @@ def _weights(run: Path) -> tuple[dict, dict]:
     return load_file(str(ckpt / "policy" / "model.safetensors")), ck.load_trainer_state(ckpt)["model"]
 
 
-def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
+def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     data = train_fakes.write_demo_dir(tmp_path / "demos", n=20)
     straight = tmp_path / "straight"
     ref = _train(straight, data, wait=False)
@@ -153,7 +153,9 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert ck.latest_checkpoint(killed).name == "step_0000008"
-    _train(killed, data, "--resume")
+    # Resuming in-process saves an interpreter start-up; the killed run was its own process.
+    assert cli_main(["train", "--data", str(data), "--out", str(killed), "--steps", "12", "--save-every", "4",
+                     "--ema", "0.9", "--set", "sleep_s=0.25", "--resume", *TINY]) == 0
     ref.communicate(timeout=120)
     assert ck.latest_checkpoint(killed).name == ck.latest_checkpoint(straight).name == "step_0000012"
     (ema_a, raw_a), (ema_b, raw_b) = _weights(straight), _weights(killed)

@@ -1,0 +1,113 @@
+import json
+
+import av
+import numpy as np
+import pytest
+import torch
+
+import train_fakes
+from incom.cli import main as cli_main
+from incom.evaluate import env_seed, evaluate, markdown_table
+
+SCHEMA = {"task", "policy", "episodes_per_seed", "seeds", "mean", "std", "episodes", "wall_s"}
+
+
+@pytest.fixture
+def forward_policy(monkeypatch):
+    """A test_mlp whose chunk always drives action[0] = +1 (the fake reach then succeeds in ~4-7 steps)."""
+    train_fakes.install(monkeypatch)
+    torch.manual_seed(0)
+    policy = train_fakes.MLPPolicy(train_fakes.MLPConfig())
+    last = policy.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.zero_()
+        last.bias.view(policy.config.horizon, -1)[:, 0] = 1.0
+    return policy.eval()
+
+
+def test_protocol_result_schema_and_rates(forward_policy):
+    res = evaluate(forward_policy, "fake_reach", seeds=(0, 1), episodes=3, make_env=train_fakes.make_env)
+    assert SCHEMA <= set(res)
+    assert res["seeds"] == {"0": 1.0, "1": 1.0} and res["mean"] == 1.0 and res["std"] == 0.0
+    assert [(e["seed"], e["episode"]) for e in res["episodes"]] == [(s, i) for s in (0, 1) for i in range(3)]
+    ep = res["episodes"][4]
+    assert ep["env_seed"] == env_seed(1, 1) == 100_001
+    assert 4 <= ep["steps"] <= 7 and len(ep["actions"]) == ep["steps"] and len(ep["actions"][0]) == 13
+    assert len(ep["scale_weights"]) == ep["steps"] and sum(ep["scale_weights"][0]) == pytest.approx(1, abs=1e-3)
+    json.dumps(res)  # the whole record must be JSON-serialisable
+
+
+def test_failing_task_runs_env_length_and_mean_std_over_seeds(forward_policy, monkeypatch):
+    res = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=2, make_env=train_fakes.make_env)
+    assert res["mean"] == 0.0 and all(e["steps"] == 30 for e in res["episodes"])  # FakeEnv length
+    table = markdown_table({**res, "seeds": {"0": 0.5, "1": 1.0}, "mean": 0.75, "std": 0.25})
+    assert "| fake_never | test_mlp | 50.0 | 100.0 | 75.0 ± 25.0 | 2 |" in table
+
+
+def test_receding_horizon_replans_and_feeds_executed_history(forward_policy):
+    seen = []
+    chunk = forward_policy.predict_action_chunk
+
+    def spy(obs, generator=None):
+        seen.append((obs["action_history"][0].clone(), obs["history_mask"][0].clone()))
+        return chunk(obs, generator)
+
+    forward_policy.predict_action_chunk = spy
+    res = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, execute=3, max_steps=8,
+                   make_env=train_fakes.make_env)
+    ep = res["episodes"][0]
+    assert ep["replan_steps"] == [0, 3, 6] and ep["steps"] == 8
+    hist, mask = seen[1]
+    assert mask.tolist() == [False, True, True, True]  # H=4, three actions executed so far
+    assert torch.allclose(hist[1:], torch.tensor(ep["actions"][:3]), atol=1e-4)
+    assert not seen[0][1].any()
+
+
+def test_bad_options_are_rejected(forward_policy):
+    for kw, msg in [({"execute": 9}, "must be in"), ({"temporal_ensemble": True}, "no select_action")]:
+        with pytest.raises(ValueError, match=msg):
+            evaluate(forward_policy, "fake_reach", episodes=1, make_env=train_fakes.make_env, **kw)
+
+
+def test_video_of_head_camera(forward_policy, tmp_path):
+    res = evaluate(forward_policy, "fake_reach", seeds=(0,), episodes=1, make_env=train_fakes.make_env,
+                   video_dir=tmp_path)
+    ep = res["episodes"][0]
+    with av.open(ep["video"]) as c:
+        frames = [f.to_ndarray(format="rgb24") for f in c.decode(video=0)]
+    assert len(frames) == ep["steps"] and frames[0].shape == (8, 8, 3)
+    assert abs(int(frames[-1].mean()) - int(frames[0].mean())) > 10  # the fake camera brightens as x grows
+
+
+def test_parallel_workers_match_one_process(forward_policy, tmp_path):
+    forward_policy.save(tmp_path / "policy")
+    kw = dict(seeds=(0, 1), episodes=2, make_env=train_fakes.make_env_registering, policy_dir=tmp_path / "policy")
+    one = evaluate(forward_policy, "fake_reach", **kw)
+    two = evaluate(forward_policy, "fake_reach", workers=2, **kw)
+    assert one["episodes"] == two["episodes"]
+
+
+def test_cli_writes_json_and_markdown(forward_policy, tmp_path):
+    forward_policy.save(tmp_path / "policy")
+    out = tmp_path / "res" / "r.json"
+    assert cli_main(["eval", "--run", str(tmp_path / "policy"), "--task", "fake_reach", "--episodes", "2",
+                     "--seeds", "0", "1", "2", "--out", str(out), "--execute", "4"]) == 0
+    res = json.loads(out.read_text())
+    assert SCHEMA | {"run", "command"} <= set(res) and set(res["seeds"]) == {"0", "1", "2"}
+    assert len(res["episodes"]) == 6 and res["execute"] == 4
+    assert "| fake_reach | test_mlp | 100.0 | 100.0 | 100.0 | 100.0 ± 0.0 | 2 |" in out.with_suffix(".md").read_text()
+
+
+@pytest.mark.sim
+def test_real_env_one_short_episode(monkeypatch):
+    if train_fakes.REAL_ENV_MAKE is None:
+        pytest.skip("incom.envs.make is not available yet")
+    train_fakes.install(monkeypatch)
+    task = "pick"
+    env = train_fakes.REAL_ENV_MAKE(task, seed=0, n_points=256)
+    obs, _ = env.reset(seed=0)
+    policy = train_fakes.MLPPolicy(train_fakes.MLPConfig(proprio_dim=int(np.asarray(obs["proprio"]).shape[-1])))
+    res = evaluate(policy.eval(), task, seeds=(0,), episodes=1, max_steps=10, n_points=256,
+                   make_env=lambda *a, **k: env)
+    assert res["episodes"][0]["steps"] <= 10 and res["seeds"]["0"] in (0.0, 1.0)
