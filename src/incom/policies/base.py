@@ -65,6 +65,11 @@ class Policy(nn.Module, ABC):
     def preset_config(cls, preset: str) -> PolicyConfig:
         return cls.config_class()
 
+    @classmethod
+    def prepare_loaded_config(cls, cfg: PolicyConfig) -> PolicyConfig:
+        """Adjust a saved config before rebuilding (e.g. drop paths to pretrained weights)."""
+        return cfg
+
     def validate(self, batch: Batch, *, train: bool = False) -> int:
         return validate_batch(batch, self.config.batch_spec(), train=train)
 
@@ -110,7 +115,7 @@ class Policy(nn.Module, ABC):
         klass = policy_class(meta["policy"])
         if cls is not Policy and not issubclass(klass, cls):
             raise ValueError(f"{directory} holds a {meta['policy']!r} policy, not {cls.__name__}")
-        policy = klass(from_dict(klass.config_class, meta["config"]))
+        policy = klass(klass.prepare_loaded_config(from_dict(klass.config_class, meta["config"])))
         try:
             state = load_file(str(directory / WEIGHTS_FILE))
         except Exception as e:  # safetensors raises several types for truncated/corrupt files

@@ -1,0 +1,97 @@
+"""DARM: Dual-stream Affinity Refinement Module (paper §3.3).
+
+Per pyramid level, 3D voxel tokens (queries) attend to 2D patch tokens (keys) through an attention map fused by
+``f_refine`` from a geometric affinity (positional encodings) and a semantic affinity (features); a Sinkhorn prior
+built from the geometric affinity regularises the semantic one: L_align = KL(P_sem || sg(T*)).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from incom.model.sinkhorn import sinkhorn
+from incom.model.tokens import TokenSet
+
+
+@dataclass
+class DARMConfig:
+    refine_hidden: int = 8
+    sinkhorn_eps: float = 0.05  # C = 1 - softmax(A_geo) lies in [0, 1]; eps 0.05 keeps a peaked prior peaked
+    sinkhorn_iters: int = 20
+    geometric_regulariser: bool = True
+
+
+def masked_softmax(logits: torch.Tensor, key_mask: torch.Tensor) -> torch.Tensor:
+    return logits.masked_fill(~key_mask[:, None, :], float("-inf")).softmax(-1)
+
+
+def kl_rows(p: torch.Tensor, q: torch.Tensor, row_mask: torch.Tensor, eps: float = 1e-8) -> torch.Tensor:
+    """Mean over valid rows of KL(p_row || q_row) = sum p (log p - log q)."""
+    kl = (p * ((p + eps).log() - (q + eps).log())).sum(-1)
+    return (kl * row_mask).sum() / row_mask.sum().clamp_min(1)
+
+
+class DARMLevel(nn.Module):
+    """One level: A_geo from positional encodings, A_sem from features, both scaled dot products."""
+
+    def __init__(self, dim: int, cfg: DARMConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.q_geo, self.k_geo = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.q_sem, self.k_sem = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        self.value, self.out = nn.Linear(dim, dim), nn.Linear(dim, dim)
+        # 1x1 kernels: voxel order carries no neighbourhood, so f_refine mixes the two affinities per pair only.
+        self.f_refine = nn.Sequential(nn.Conv2d(2, cfg.refine_hidden, 1), nn.GELU(), nn.Conv2d(cfg.refine_hidden, 1, 1))
+        self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.scale = 1 / math.sqrt(dim)
+
+    def affinities(self, pts: TokenSet, pe3d, patches: TokenSet, pe2d):
+        a_geo = self.q_geo(pe3d) @ self.k_geo(pe2d).transpose(1, 2) * self.scale
+        a_sem = self.q_sem(pts.feats) @ self.k_sem(patches.feats).transpose(1, 2) * self.scale
+        return a_geo, a_sem
+
+    def forward(self, pts: TokenSet, pe3d: torch.Tensor, patches: TokenSet, pe2d: torch.Tensor):
+        a_geo, a_sem = self.affinities(pts, pe3d, patches, pe2d)
+        logits = self.f_refine(torch.stack([a_geo, a_sem], dim=1)).squeeze(1)
+        attn = masked_softmax(logits, patches.mask)
+        x = self.norm1(pts.feats + self.out(attn @ self.value(patches.feats)))
+        x = self.norm2(x + self.ffn(x))
+        fused = TokenSet(x * pts.mask[..., None], pts.pos, pts.mask)
+        loss = self.align_loss(a_geo, a_sem, pts.mask, patches.mask) if self.cfg.geometric_regulariser else None
+        return fused, attn, loss
+
+    def align_loss(self, a_geo, a_sem, row_mask, col_mask) -> torch.Tensor:
+        with torch.no_grad():  # sg(T*): the geometric prior is a target only
+            cost = 1 - masked_softmax(a_geo, col_mask)
+            plan = sinkhorn(cost, row_mask, col_mask, self.cfg.sinkhorn_eps, self.cfg.sinkhorn_iters)
+            target = plan / plan.sum(-1, keepdim=True).clamp_min(1e-12)
+        p_sem = masked_softmax(a_sem, col_mask)
+        return kl_rows(p_sem, target, row_mask)
+
+
+class DARM(nn.Module):
+    """All levels; positions of voxels and patches go through one shared positional encoder."""
+
+    def __init__(self, dim: int, cfg: DARMConfig, pos_encoder: nn.Module, num_levels: int = 3):
+        super().__init__()
+        self.pos_encoder = pos_encoder
+        self.levels = nn.ModuleList(DARMLevel(dim, cfg) for _ in range(num_levels))
+
+    def forward(self, pts_levels: list[TokenSet], patch_levels: list[TokenSet]):
+        fused, attns, losses = [], [], []
+        for level, pts, patches in zip(self.levels, pts_levels, patch_levels):
+            f, a, loss = level(pts, self.pos_encoder(pts.pos), patches, self.pos_encoder(patches.pos))
+            fused.append(f)
+            attns.append(a)
+            if loss is not None:
+                losses.append(loss)
+        align = torch.stack(losses).mean() if losses else None
+        return fused, align, attns
+
+
+__all__ = ["DARM", "DARMConfig", "DARMLevel", "kl_rows", "masked_softmax"]

@@ -1,0 +1,139 @@
+"""DCFM: Decoupled Coordinated Flow Matching decoder (paper §3.4, App. Fig. "Comparison of the Action Decoders").
+
+Two parallel transformer branches (base, arm), each with a learnable ``TrendToken``. Every block: self-attention in
+the branch, cross-attention to the conditioning c, then each branch's tokens cross-attend to the other branch's
+Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for the ablations:
+``shared`` (one decoder, one head), ``sequential`` (base first, arm conditioned on base's output),
+``unidirectional`` (exchange base -> arm only); ``stop_gradient`` and ``trend_token`` switches.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from incom.layout import ActionLayout
+from incom.model.flow import time_embedding
+
+MODES = ("dcfm", "shared", "sequential", "unidirectional")
+
+
+class TrendToken(nn.Module):
+    """A learnable token prepended to a branch's action tokens; self-attention lets it aggregate the motion trend."""
+
+    def __init__(self, dim: int):
+        super().__init__()
+        self.token = nn.Parameter(torch.randn(1, 1, dim) * 0.02)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.token.expand(x.shape[0], -1, -1), x], dim=1)
+
+
+class BranchBlock(nn.Module):
+    """Pre-norm block; ``exchange`` is the inter-branch cross-attention (absent where nothing is exchanged)."""
+
+    def __init__(self, dim: int, heads: int, exchange: bool):
+        super().__init__()
+        mha = lambda: nn.MultiheadAttention(dim, heads, batch_first=True)  # noqa: E731
+        self.n_self, self.self_attn = nn.LayerNorm(dim), mha()
+        self.n_cross, self.cross_attn = nn.LayerNorm(dim), mha()
+        if exchange:
+            self.n_x, self.n_kv, self.x_attn = nn.LayerNorm(dim), nn.LayerNorm(dim), mha()
+        self.n_ff = nn.LayerNorm(dim)
+        self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+
+    def attend(self, x, cond, cond_mask):
+        h = self.n_self(x)
+        x = x + self.self_attn(h, h, h, need_weights=False)[0]
+        h = self.n_cross(x)
+        return x + self.cross_attn(h, cond, cond, key_padding_mask=~cond_mask, need_weights=False)[0]
+
+    def exchange(self, x, other):
+        kv = self.n_kv(other)
+        return x + self.x_attn(self.n_x(x), kv, kv, need_weights=False)[0]
+
+    def ff(self, x):
+        return x + self.ffn(self.n_ff(x))
+
+
+class Branch(nn.Module):
+    def __init__(self, in_dim: int, dim: int, heads: int, blocks: int, horizon: int, trend: bool, exchange: bool):
+        super().__init__()
+        self.embed = nn.Linear(in_dim, dim)
+        self.pos = nn.Parameter(torch.randn(1, horizon, dim) * 0.02)
+        self.trend = TrendToken(dim) if trend else None
+        self.blocks = nn.ModuleList(BranchBlock(dim, heads, exchange) for _ in range(blocks))
+        self.norm = nn.LayerNorm(dim)
+        self.head = nn.Linear(dim, in_dim)
+
+    def start(self, a: torch.Tensor, temb: torch.Tensor) -> torch.Tensor:
+        x = self.embed(a) + self.pos
+        x = self.trend(x) if self.trend is not None else x
+        return x + temb[:, None]
+
+    def summary(self, x: torch.Tensor) -> torch.Tensor:
+        """What the other branch reads: the Trend Token, or all action tokens when there is none."""
+        return x[:, :1] if self.trend is not None else x
+
+    def actions(self, x: torch.Tensor) -> torch.Tensor:
+        return x[:, 1:] if self.trend is not None else x
+
+    def finish(self, x: torch.Tensor) -> torch.Tensor:
+        return self.head(self.norm(self.actions(x)))
+
+
+class DCFMDecoder(nn.Module):
+    """Velocity network v_theta(a_t, t, c) -> (B, Tp, A), base and arm dims placed by the action layout."""
+
+    def __init__(self, layout: ActionLayout, horizon: int, dim: int = 256, heads: int = 8, blocks: int = 4,
+                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True):
+        super().__init__()
+        if mode not in MODES:
+            raise ValueError(f"decoder mode must be one of {MODES}, got {mode!r}")
+        self.layout, self.mode, self.stop_gradient, self.dim = layout, mode, stop_gradient, dim
+        self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        if mode == "shared":
+            self.shared = Branch(layout.dim, dim, heads, blocks, horizon, trend=False, exchange=False)
+            return
+        exchange = mode in ("dcfm", "unidirectional")
+        self.base = Branch(len(layout.base), dim, heads, blocks, horizon, trend_token, exchange and mode == "dcfm")
+        self.arm = Branch(len(layout.arm), dim, heads, blocks, horizon, trend_token, exchange)
+
+    def forward(self, a_t, t, cond, cond_mask):
+        temb = self.time_mlp(time_embedding(t, self.dim))
+        if self.mode == "shared":
+            x = self.shared.start(a_t, temb)
+            for blk in self.shared.blocks:
+                x = blk.ff(blk.attend(x, cond, cond_mask))
+            return self.shared.finish(x)
+        xb = self.base.start(a_t[..., list(self.layout.base)], temb)
+        xa = self.arm.start(a_t[..., list(self.layout.arm)], temb)
+        if self.mode == "sequential":
+            xb, xa = self._sequential(xb, xa, cond, cond_mask)
+        else:
+            xb, xa = self._parallel(xb, xa, cond, cond_mask)
+        v = a_t.new_zeros(a_t.shape)
+        v[..., list(self.layout.base)] = self.base.finish(xb)
+        v[..., list(self.layout.arm)] = self.arm.finish(xa)
+        return v
+
+    def _parallel(self, xb, xa, cond, cond_mask):
+        for bb, ab in zip(self.base.blocks, self.arm.blocks):
+            xb, xa = bb.attend(xb, cond, cond_mask), ab.attend(xa, cond, cond_mask)
+            from_base, from_arm = self.base.summary(xb), self.arm.summary(xa)
+            if self.stop_gradient:  # forward information only: no gradient from one branch's loss into the other
+                from_base, from_arm = from_base.detach(), from_arm.detach()
+            new_xa = ab.exchange(xa, from_base)
+            new_xb = bb.exchange(xb, from_arm) if self.mode == "dcfm" else xb
+            xb, xa = bb.ff(new_xb), ab.ff(new_xa)
+        return xb, xa
+
+    def _sequential(self, xb, xa, cond, cond_mask):
+        for blk in self.base.blocks:
+            xb = blk.ff(blk.attend(xb, cond, cond_mask))
+        base_out = self.base.norm(self.base.actions(xb))  # the arm decoder reads the finished base decoding
+        memory = torch.cat([cond, base_out], dim=1)
+        mask = torch.cat([cond_mask, cond_mask.new_ones(base_out.shape[:2])], dim=1)
+        for blk in self.arm.blocks:
+            xa = blk.ff(blk.attend(xa, memory, mask))
+        return xb, xa

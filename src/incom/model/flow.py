@@ -1,0 +1,64 @@
+"""Conditional flow matching (paper Eqs. 6–7), independent of the velocity network, and the Euler sampler."""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from incom.layout import ActionLayout
+
+
+def flow_path(a0: torch.Tensor, a1: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """a_t = (1 - t) a0 + t a1 and the constant target velocity u = a1 - a0; t is (B,)."""
+    tt = t.view(-1, *([1] * (a1.dim() - 1)))
+    return (1 - tt) * a0 + tt * a1, a1 - a0
+
+
+def branch_mse(pred: torch.Tensor, target: torch.Tensor, layout: ActionLayout, mask: torch.Tensor | None):
+    """Eq. 7's sum over {base, arm} of the squared error, each branch averaged over its valid elements."""
+    mask = torch.ones(pred.shape[:2], dtype=torch.bool, device=pred.device) if mask is None else mask
+    w = mask.float()[..., None]
+    parts = {}
+    for name, idx in (("base", layout.base), ("arm", layout.arm)):
+        err = (pred[..., list(idx)] - target[..., list(idx)]).pow(2) * w
+        parts[name] = err.sum() / (w.sum() * len(idx)).clamp_min(1)
+    return parts["base"] + parts["arm"], parts
+
+
+def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    """Sinusoidal embedding of t in [0, 1] (scaled by 1000 like diffusion timesteps)."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000) * torch.arange(half, device=t.device, dtype=torch.float32) / half)
+    ang = 1000 * t.float()[:, None] * freqs
+    return torch.cat([ang.sin(), ang.cos()], dim=-1)
+
+
+class FlowHead(nn.Module):
+    """Wraps a velocity network ``net(a_t, t, cond, cond_mask) -> v``: training loss and K-step Euler sampling."""
+
+    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10):
+        super().__init__()
+        self.net, self.layout, self.horizon, self.steps = net, layout, horizon, steps
+
+    def loss(self, cond, cond_mask, actions, action_mask=None, generator=None):
+        B = actions.shape[0]
+        a0 = torch.randn(actions.shape, generator=generator, device=actions.device)
+        t = torch.rand(B, generator=generator, device=actions.device)
+        a_t, u = flow_path(a0, actions, t)
+        v = self.net(a_t, t, cond, cond_mask)
+        loss, parts = branch_mse(v, u, self.layout, action_mask)
+        return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
+
+    @torch.no_grad()
+    def sample(self, cond, cond_mask, generator=None, noise=None):
+        """Euler from a0 ~ N(0, I) at t=0 to t=1; the conditioning is computed once by the caller."""
+        B = cond.shape[0]
+        a = noise if noise is not None else torch.randn(B, self.horizon, self.layout.dim, generator=generator,
+                                                        device=cond.device)
+        dt = 1.0 / self.steps
+        for i in range(self.steps):
+            t = torch.full((B,), i * dt, device=cond.device)
+            a = a + dt * self.net(a, t, cond, cond_mask)
+        return a

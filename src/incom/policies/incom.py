@@ -1,0 +1,215 @@
+"""The InCoM policy: encoders -> DARM -> IDPPM reweighting -> DCFM flow decoder (paper Fig. 2, Eq. 8).
+
+L_total = L_flow + lambda_scale * L_scale + lambda_align * L_align. The observation is encoded once per chunk;
+the flow sampler calls only the decoder, K times.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import nn
+
+from incom.batch import Batch, BatchSpec, validate_batch
+from incom.config import PolicyConfig, replace
+from incom.model.darm import DARM, DARMConfig
+from incom.model.dcfm import DCFMDecoder
+from incom.model.dense_head import DenseHead
+from incom.model.flow import FlowHead
+from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
+from incom.model.posenc import PositionEncoder
+from incom.model.qformer import QFormerFusion
+from incom.model.tokens import TokenSet
+from incom.model.vision import PAPER_VISION, VisionConfig, VisionEncoder
+from incom.policies.base import Policy, register_policy
+
+SCALE_WEIGHTS = ("intent", "fixed_uniform", "single_scale")
+FUSIONS = ("darm", "qformer")
+DECODERS = ("dcfm", "shared", "sequential", "unidirectional", "dense")
+
+
+@dataclass
+class PointsConfig:
+    n_points: int = 1024
+    voxel_size: float = 0.05
+    channels: tuple[int, int, int] = (32, 64, 128)
+    max_tokens: int | None = 256
+    use_rgb: bool = True
+
+
+@dataclass
+class InComConfig(PolicyConfig):
+    dim: int = 256
+    vision: VisionConfig = field(default_factory=VisionConfig)
+    points: PointsConfig = field(default_factory=PointsConfig)
+    fusion: str = "darm"
+    darm: DARMConfig = field(default_factory=DARMConfig)
+    qformer_queries: int = 32
+    scale_weights: str = "intent"
+    history_layers: int = 2
+    history_heads: int = 4
+    history_tokens: bool = False  # also put the raw action-history tokens into c ("w/o intent modulation")
+    kinematic_alpha: float = 1.0  # Eq. 2's balancing coefficient (value not given in the paper)
+    decoder: str = "dcfm"
+    decoder_blocks: int = 4
+    decoder_heads: int = 8
+    stop_gradient: bool = True
+    trend_token: bool = True
+    flow_steps: int = 10
+    lambda_scale: float = 1.0
+    lambda_align: float = 0.01
+    lambda_ent: float = 0.1
+
+    def __post_init__(self):
+        for name, value, allowed in (("scale_weights", self.scale_weights, SCALE_WEIGHTS),
+                                     ("fusion", self.fusion, FUSIONS), ("decoder", self.decoder, DECODERS)):
+            if value not in allowed:
+                raise ValueError(f"InComConfig.{name} must be one of {allowed}, got {value!r}")
+
+
+PRESETS = {
+    # CPU/test size: tiny random-init ViT (fully fine-tuned: random weights have nothing to preserve), 128-d model.
+    "tiny": dict(dim=128, decoder_heads=4, proprio_dim=30,
+                 vision=VisionConfig(finetune="full"),
+                 points=PointsConfig(channels=(16, 32, 64), max_tokens=128, voxel_size=0.06)),
+    # Paper App. "Policy Implementation Details": DINOv2-base + rsLoRA, 256-d, 4 blocks x 8 heads, H = Tp = 8.
+    "paper": dict(dim=256, proprio_dim=30, vision=PAPER_VISION,
+                  points=PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)),
+}
+
+
+@register_policy("incom")
+class InComPolicy(Policy):
+    config_class = InComConfig
+
+    @classmethod
+    def preset_config(cls, preset: str) -> InComConfig:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+        return cls.config_class(**PRESETS[preset])
+
+    @classmethod
+    def prepare_loaded_config(cls, cfg: InComConfig) -> InComConfig:
+        # Weights come from the checkpoint, so the pretrained folder is not needed (or present) at load time.
+        return replace(cfg, **{"vision.pretrained_path": None})
+
+    def __init__(self, config: InComConfig):
+        super().__init__(config)
+        c, D = config, config.dim
+        from incom.model.points import SparsePointEncoder  # TODO(top-level once points.py lands)
+
+        self.vision = VisionEncoder(c.vision)
+        self.points = SparsePointEncoder(out_dim=D, channels=c.points.channels, voxel_size=c.points.voxel_size,
+                                         use_rgb=c.points.use_rgb, max_tokens=c.points.max_tokens)
+        self.patch_proj = nn.ModuleList(nn.Sequential(nn.Linear(c.vision.hidden_size, D), nn.LayerNorm(D))
+                                        for _ in range(3))
+        pos = PositionEncoder(D)
+        self.fusion = (DARM(D, c.darm, pos) if c.fusion == "darm"
+                       else QFormerFusion(D, pos, num_queries=c.qformer_queries))
+        self.idppm = IDPPM(c.action_dim, c.vision.hidden_size, D, c.history_layers, c.history_heads, c.history)
+        self.level_embed = nn.Parameter(torch.randn(3, D) * 0.02)
+        self.proprio_in = nn.Linear(c.proprio_dim, D)
+        self.history_in = nn.Linear(c.action_dim, D) if c.history_tokens else None
+        if c.decoder == "dense":
+            self.head = DenseHead(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks)
+        else:
+            net = DCFMDecoder(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, mode=c.decoder,
+                              stop_gradient=c.stop_gradient, trend_token=c.trend_token)
+            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps)
+        self.last_scale_weights: torch.Tensor | None = None
+
+    # --- inputs --------------------------------------------------------------------------------------
+    def validate(self, batch: Batch, *, train: bool = False) -> int:
+        spec: BatchSpec = self.config.batch_spec()
+        B = validate_batch(batch, spec, train=train)
+        for key in ("intrinsics", "cam_to_base"):
+            if key not in batch:
+                raise ValueError(f"batch is missing {key!r}: DARM places 2D patches in 3D with the camera geometry")
+        return B
+
+    def _normalized(self, batch: Batch) -> dict:
+        """New tensors only: the caller's batch is never modified."""
+        B, H = batch["action_history"].shape[:2]
+        n = self.normalizer
+        out = {
+            "proprio": n.normalize_proprio(batch["proprio"].float()),
+            "action_history": n.normalize_action(batch["action_history"].float()),
+            "history_mask": batch.get("history_mask", torch.ones(B, H, dtype=torch.bool, device=self.device)),
+        }
+        out["action_history"] = out["action_history"] * out["history_mask"][..., None]
+        return out
+
+    # --- encoder (once per chunk) --------------------------------------------------------------------
+    def encode(self, batch: Batch, norm: dict) -> dict:
+        """Observation + history -> conditioning tokens c (B, L, D), its mask, w_t and auxiliary losses."""
+        c = self.config
+        patch_levels, v_global = self.vision(batch["images"])
+        patch_pos = self.vision.patch_positions(batch.get("depth"), batch["intrinsics"].float(),
+                                                batch["cam_to_base"].float(), tuple(batch["images"].shape[-2:]))
+        patch_mask = torch.ones(patch_pos.shape[:2], dtype=torch.bool, device=patch_pos.device)
+        patches = [TokenSet(proj(f), patch_pos, patch_mask) for proj, f in zip(self.patch_proj, patch_levels)]
+        pts_mask = batch.get("point_mask")
+        if pts_mask is None:
+            pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
+        voxels = self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask)
+        fused, align, attn = self.fusion(voxels, patches)
+
+        h, logits = self.idppm(norm["action_history"], norm["history_mask"], v_global)
+        w = self._level_weights(logits)
+        tokens, masks = [], []
+        for k, level in enumerate(fused):
+            if w[:, k].abs().sum() == 0:  # single_scale drops levels entirely rather than feeding zeros
+                continue
+            # Scaled by 3·w_k so that uniform weights leave the features unchanged.
+            tokens.append((level.feats + self.level_embed[k]) * (3 * w[:, k, None, None]))
+            masks.append(level.mask)
+        extra = [self.proprio_in(norm["proprio"])[:, None], h[:, None]]
+        extra_mask = [torch.ones(h.shape[0], 2, dtype=torch.bool, device=h.device)]
+        if self.history_in is not None:
+            extra.append(self.history_in(norm["action_history"]))
+            extra_mask.append(norm["history_mask"])
+        cond = torch.cat(tokens + extra, dim=1)
+        cond_mask = torch.cat(masks + extra_mask, dim=1)
+        return {"cond": cond, "cond_mask": cond_mask, "w": w, "logits": logits, "align": align, "attn": attn}
+
+    def _level_weights(self, logits: torch.Tensor) -> torch.Tensor:
+        mode = self.config.scale_weights
+        if mode == "intent":
+            return logits.softmax(-1)
+        if mode == "fixed_uniform":
+            return torch.full_like(logits, 1 / 3)
+        return torch.tensor([0.0, 0.0, 1.0], device=logits.device).expand_as(logits)  # single (deep) scale
+
+    # --- training ----------------------------------------------------------------------------------------
+    def forward(self, batch: Batch, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
+        self.validate(batch, train=True)
+        c = self.config
+        norm = self._normalized(batch)
+        enc = self.encode(batch, norm)
+        target = self.normalizer.normalize_action(batch["actions"].float())
+        flow, logs = self.head.loss(enc["cond"], enc["cond_mask"], target, batch.get("action_mask"), generator)
+        total = flow
+        logs["loss/flow"] = flow.detach()
+        if c.scale_weights == "intent":
+            i_base, i_arm = kinematic_activity(norm["action_history"], norm["history_mask"], self.layout,
+                                               c.kinematic_alpha)
+            l_scale = scale_loss(enc["logits"], kinematic_target(i_base, i_arm), c.lambda_ent)
+            total = total + c.lambda_scale * l_scale
+            logs["loss/scale"] = l_scale.detach()
+        if enc["align"] is not None:
+            total = total + c.lambda_align * enc["align"]
+            logs["loss/align"] = enc["align"].detach()
+        logs["loss/total"] = total.detach()
+        logs["w_t"] = enc["w"].detach()
+        return total, logs
+
+    # --- inference -----------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None,
+                             noise: torch.Tensor | None = None) -> torch.Tensor:
+        self.validate(obs)
+        enc = self.encode(obs, self._normalized(obs))
+        self.last_scale_weights = enc["w"].detach()
+        actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise)
+        return self.normalizer.unnormalize_action(actions.clamp(-1, 1))

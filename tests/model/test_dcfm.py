@@ -1,0 +1,96 @@
+import pytest
+import torch
+
+from incom.layout import FETCH
+from incom.model.dcfm import DCFMDecoder, TrendToken
+from incom.model.flow import FlowHead, branch_mse, flow_path
+
+B, TP, D = 2, 8, 32
+
+
+def inputs(seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return (torch.randn(B, TP, 13, generator=g), torch.rand(B, generator=g), torch.randn(B, 5, D, generator=g),
+            torch.ones(B, 5, dtype=torch.bool))
+
+
+def decoder(**kw):
+    torch.manual_seed(0)
+    return DCFMDecoder(FETCH, TP, dim=D, heads=4, blocks=2, **kw)
+
+
+def base_grad_through_arm_loss(stop_gradient: bool) -> float:
+    dec = decoder(stop_gradient=stop_gradient)
+    a, t, c, m = inputs()
+    v = dec(a, t, c, m)
+    v[..., list(FETCH.arm)].pow(2).sum().backward()
+    return sum(p.grad.abs().sum().item() for p in dec.base.parameters() if p.grad is not None)
+
+
+def test_stop_gradient_blocks_arm_loss_from_base_branch():
+    assert base_grad_through_arm_loss(stop_gradient=True) == 0.0
+    assert base_grad_through_arm_loss(stop_gradient=False) > 0.0
+
+
+def dependence(dec):
+    """(does base output change with arm input, does arm output change with base input)."""
+    a, t, c, m = inputs()
+    v = dec(a, t, c, m)
+    a_arm, a_base = a.clone(), a.clone()
+    a_arm[..., list(FETCH.arm)] += 1.0
+    a_base[..., list(FETCH.base)] += 1.0
+    base_moves = not torch.allclose(v[..., list(FETCH.base)], dec(a_arm, t, c, m)[..., list(FETCH.base)])
+    arm_moves = not torch.allclose(v[..., list(FETCH.arm)], dec(a_base, t, c, m)[..., list(FETCH.arm)])
+    return base_moves, arm_moves
+
+
+@pytest.mark.parametrize("mode,expected", [("dcfm", (True, True)), ("unidirectional", (False, True)),
+                                           ("sequential", (False, True)), ("shared", (True, True))])
+def test_information_flow_per_mode(mode, expected):
+    assert dependence(decoder(mode=mode).eval()) == expected
+
+
+def test_trend_token_switch():
+    assert any(isinstance(m, TrendToken) for m in decoder().modules())
+    dec = decoder(trend_token=False)
+    assert not any(isinstance(m, TrendToken) for m in dec.modules())
+    assert dependence(dec.eval()) == (True, True)  # still exchanges, through the action tokens
+    assert not hasattr(decoder(mode="shared"), "base")
+
+
+def test_unknown_mode():
+    with pytest.raises(ValueError, match="decoder mode"):
+        decoder(mode="nope")
+
+
+def test_flow_path_and_target():
+    a0, a1 = torch.zeros(1, 2, 3), torch.ones(1, 2, 3)
+    a_t, u = flow_path(a0, a1, torch.tensor([0.25]))
+    assert torch.allclose(a_t, torch.full_like(a_t, 0.25)) and torch.equal(u, a1 - a0)
+
+
+class ConstantVelocity(torch.nn.Module):
+    def __init__(self, target):
+        super().__init__()
+        self.target = target
+
+    def forward(self, a_t, t, cond, cond_mask):
+        # The exact flow toward `target` from a_t at time t: (target - a_t) / (1 - t).
+        return (self.target - a_t) / (1 - t.view(-1, 1, 1))
+
+
+def test_euler_reaches_the_target_for_a_straight_flow():
+    target = torch.randn(B, TP, 13)
+    head = FlowHead(ConstantVelocity(target), FETCH, TP, steps=10)
+    out = head.sample(torch.zeros(B, 1, D), torch.ones(B, 1, dtype=torch.bool), noise=torch.randn(B, TP, 13))
+    assert torch.allclose(out, target, atol=1e-5)
+
+
+def test_branch_loss_is_sum_of_branch_means_and_respects_mask():
+    pred, target = torch.zeros(1, 2, 13), torch.zeros(1, 2, 13)
+    target[0, 0, 11:] = 2.0  # base error 4 on every element of step 0
+    target[0, 1, :11] = 100.0  # huge arm error on a padded step
+    mask = torch.tensor([[True, False]])
+    loss, parts = branch_mse(pred, target, FETCH, mask)
+    assert parts["base"].item() == pytest.approx(4.0) and parts["arm"].item() == 0.0
+    assert loss.item() == pytest.approx(4.0)
