@@ -110,6 +110,18 @@ def test_folders_success_only_and_make_dataset(make_h5, tmp_path):
         make_dataset([tmp_path / "lr", tmp_path / "a.h5"], PolicyConfig())
 
 
+def test_make_dataset_dispatches_lerobot_folders(tmp_path, monkeypatch):
+    import incom.data.lerobot_v3 as lerobot_v3
+
+    calls = []
+    monkeypatch.setattr(lerobot_v3, "LeRobotDataset", lambda root, **kw: calls.append((root, kw)) or kw)
+    (tmp_path / "meta").mkdir()
+    (tmp_path / "meta" / "info.json").write_text("{}")
+    out = make_dataset(tmp_path, PolicyConfig(history=3, horizon=5, cameras=("cam_high",)))
+    assert calls == [(tmp_path, out)]
+    assert out == {"history": 3, "horizon": 5, "cameras": ("cam_high",), "n_points": 1024, "seed": 0}
+
+
 def test_truncated_and_garbage_files_name_the_file(make_h5, tmp_path):
     path = make_h5("trunc.h5", lengths=(4, 4))
     data = path.read_bytes()

@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from torch.utils.data import Dataset
+from torch.utils.data import ConcatDataset, Dataset
 
 from incom.data.maniskill_h5 import ManiSkillH5Dataset, find_h5_files
 from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs
@@ -19,6 +19,7 @@ def _is_lerobot(path: Path) -> bool:
 def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> Dataset:
     """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5 demos.
 
+    Several LeRobot folders become a ``ConcatDataset`` of one reader each (the reader takes one root).
     Uses ``config.history``, ``config.horizon``, ``config.cameras``, ``config.seed`` and ``config.n_points``
     (1024 when the config has none); extra keyword arguments go to the dataset constructor.
     """
@@ -32,7 +33,8 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos in one dataset")
     if lerobot:
         from incom.data.lerobot_v3 import LeRobotDataset  # another format's reader: import only when used
-        return LeRobotDataset(paths, **kwargs)
+        parts = [LeRobotDataset(p, **kwargs) for p in paths]
+        return parts[0] if len(parts) == 1 else ConcatDataset(parts)
     return ManiSkillH5Dataset(find_h5_files(paths), **kwargs)
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import os
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -102,6 +103,29 @@ def _dataset(g: h5py.Group, name: str, where: str) -> h5py.Dataset:
     return item
 
 
+class _BlockCache:
+    """LRU of decoded row blocks of compressed datasets, so one chunk is inflated once for all its rows."""
+
+    def __init__(self, max_bytes: int):
+        self.max_bytes, self.nbytes = max_bytes, 0
+        self.blocks: OrderedDict[tuple, np.ndarray] = OrderedDict()
+
+    def row(self, key: tuple, d: h5py.Dataset, rows: int, t: int) -> np.ndarray:
+        if rows <= 1 or self.max_bytes <= 0:
+            return d[t]
+        b = t // rows
+        block = self.blocks.get((key, b))
+        if block is None:
+            block = d[b * rows:(b + 1) * rows]
+            self.blocks[(key, b)] = block
+            self.nbytes += block.nbytes
+            while self.nbytes > self.max_bytes and len(self.blocks) > 1:
+                self.nbytes -= self.blocks.popitem(last=False)[1].nbytes
+        else:
+            self.blocks.move_to_end((key, b))
+        return block[t - b * rows]
+
+
 class ManiSkillH5Dataset(Dataset):
     """Samples (episode e, step t): observation t, history actions t-H..t-1, target actions t..t+Tp-1.
 
@@ -109,12 +133,13 @@ class ManiSkillH5Dataset(Dataset):
     action (``pad="last"``) with ``action_mask`` False. Episodes shorter than ``min_episode_length`` actions raise
     (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index comes from
     group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe workers).
-    Point subsets are deterministic per (seed, index).
+    Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
+    gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
     """
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
-                 success_only: bool = False, pad: str = "last"):
+                 success_only: bool = False, pad: str = "last", cache_mb: int = 256):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
         self.files = find_h5_files(paths)
@@ -129,8 +154,9 @@ class ManiSkillH5Dataset(Dataset):
             raise ValueError(f"no episodes in {[str(f) for f in self.files]}"
                              + (" (success_only=True kept none)" if success_only else ""))
         self.index = EpisodeIndex([ep.length for ep in self.episodes])
-        self._handles: dict[int, h5py.File] = {}
+        self.cache_mb = cache_mb
         self._pid: int | None = None
+        self._process_state()
 
     # ------------------------------------------------------------------ index
     def _scan_file(self, file_idx: int, path: Path) -> None:
@@ -227,34 +253,52 @@ class ManiSkillH5Dataset(Dataset):
         return len(self.index)
 
     # ------------------------------------------------------------------ reading
+    def _process_state(self) -> None:
+        """Reset handles and caches in a new process: inherited h5py handles are not fork-safe."""
+        if self._pid != os.getpid():
+            self._handles, self._members, self._pid = {}, {}, os.getpid()
+            self._blocks = _BlockCache(self.cache_mb * 2**20)
+
     def _file(self, file_idx: int) -> h5py.File:
-        if self._pid != os.getpid():  # inherited handles are not fork-safe: reopen in each worker
-            self._handles, self._pid = {}, os.getpid()
+        self._process_state()
         if file_idx not in self._handles:
             path = self.files[file_idx]
-            try:
-                self._handles[file_idx] = h5py.File(path, "r")
+            try:  # HDF5's own chunk cache is off: _BlockCache caches decoded rows across all episodes
+                self._handles[file_idx] = h5py.File(path, "r", rdcc_nbytes=0)
             except _H5_ERRORS as e:
                 raise ValueError(f"{path}: cannot open as HDF5, corrupt or truncated file ({e})") from e
         return self._handles[file_idx]
 
+    def _episode_members(self, ep: _Episode) -> dict[str, tuple[h5py.Dataset, int]]:
+        """The episode's datasets read per sample -> (dataset, rows per compressed chunk), looked up once."""
+        self._process_state()
+        key = (ep.file, ep.key)
+        if key not in self._members:
+            g = self._file(ep.file)[ep.key]
+            names = ["agent/qpos", "agent/qvel"] + [f"extra/{p}" for p, _ in self._layout["extra"]]
+            names += [f"sensor_{kind}/{cam}/{k}" for cam in self.cameras
+                      for kind, k in (("data", "rgb"), ("data", "depth"), ("param", "intrinsic_cv"),
+                                      ("param", "extrinsic_cv"))]
+            members = {n: g["obs"][n] for n in names} | {"actions": g["actions"]}
+            self._members[key] = {n: (d, d.chunks[0] if d.chunks and d.compression else 1)
+                                  for n, d in members.items()}
+        return self._members[key]
+
     def __getstate__(self):
         state = self.__dict__.copy()
-        state["_handles"], state["_pid"] = {}, None
+        state.update(_handles={}, _members={}, _pid=None, _blocks=None)
         return state
 
-    def _read_obs(self, obs: h5py.Group, t: int) -> dict:
-        raw = {"agent": {k: obs["agent"][k][t] for k in ("qpos", "qvel")}, "extra": {},
-               "sensor_data": {}, "sensor_param": {}}
-        for path, _ in self._layout["extra"]:
-            *parents, leaf = path.split("/")
-            node = raw["extra"]
+    def _read_obs(self, ep: _Episode, t: int) -> dict:
+        raw: dict = {}
+        for name, (d, rows) in self._episode_members(ep).items():
+            if name == "actions":
+                continue
+            *parents, leaf = name.split("/")
+            node = raw
             for p in parents:
                 node = node.setdefault(p, {})
-            node[leaf] = obs["extra"][path][t]
-        for cam in self.cameras:
-            raw["sensor_data"][cam] = {k: obs["sensor_data"][cam][k][t] for k in ("rgb", "depth")}
-            raw["sensor_param"][cam] = {k: obs["sensor_param"][cam][k][t] for k in ("intrinsic_cv", "extrinsic_cv")}
+            node[leaf] = self._blocks.row((ep.file, ep.key, name), d, rows, t)
         return raw
 
     def _generator(self, index: int) -> torch.Generator:
@@ -267,9 +311,8 @@ class ManiSkillH5Dataset(Dataset):
         where = f"{self.files[ep.file]} {ep.key} step {t}"
         lo, hi = window_bounds(t, ep.length, self.history, self.horizon)
         try:
-            g = self._file(ep.file)[ep.key]
-            raw = self._read_obs(g["obs"], t)
-            chunk = np.asarray(g["actions"][lo:hi], dtype=np.float32)
+            raw = self._read_obs(ep, t)
+            chunk = np.asarray(self._episode_members(ep)["actions"][0][lo:hi], dtype=np.float32)
         except _H5_ERRORS as ex:
             raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
         try:
