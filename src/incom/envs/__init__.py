@@ -1,1 +1,53 @@
-"""Simulated environments. Importing this package must not start a renderer."""
+"""Simulated environments. Importing this package must not start a renderer.
+
+``make("pick")`` builds the embedded HAB-lite Fetch task (ManiSkill3 on CPU); ``make("mshab:tidy_house/pick")``
+builds MS-HAB's own env when the ``mshab`` package and its assets are installed. Both go through
+:class:`incom.envs.wrapper.IncomEnv`.
+"""
+
+from __future__ import annotations
+
+TASKS = ("pick", "place", "open", "close")
+GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0", "close": "HabLiteClose-v0"}
+MAX_EPISODE_STEPS = 200
+
+
+def resolve_task(task: str) -> str:
+    """"pick" or "HabLitePick-v0" -> "pick"; anything else is a ValueError listing the known names."""
+    if task in GYM_IDS:
+        return task
+    by_id = {v: k for k, v in GYM_IDS.items()}
+    if task in by_id:
+        return by_id[task]
+    raise ValueError(f"unknown task {task!r}; known: {list(TASKS)}, {list(GYM_IDS.values())} "
+                     "or 'mshab:<task>/<subtask>'")
+
+
+def make_raw(task: str, *, render: bool = True, **kw):
+    """The ManiSkill gym env behind ``make`` (what ``RecordEpisode`` wraps): Fetch, pd_joint_delta_pos, CPU."""
+    import gymnasium as gym
+
+    from incom.envs import scene  # noqa: F401  (registers the HabLite gym ids)
+    from incom.envs.render import require_vulkan
+
+    require_vulkan()
+    kw.setdefault("obs_mode", "rgb+depth" if render else "state_dict")
+    kw.setdefault("sim_backend", "physx_cpu")
+    kw.setdefault("render_backend", "sapien_cpu")  # lavapipe; pass "sapien_cuda" on a GPU machine
+    return gym.make(GYM_IDS[resolve_task(task)], control_mode="pd_joint_delta_pos", **kw)
+
+
+def make(task: str, *, seed: int | None = None, n_points: int = 1024, render: bool = True, **kw):
+    """An :class:`IncomEnv` for a lite task ("pick", "HabLitePick-v0", ...) or ``"mshab:<task>/<subtask>"``."""
+    from incom.envs.wrapper import IncomEnv
+
+    if task.startswith("mshab:"):
+        from incom.envs.mshab import make_mshab
+
+        raw, steps = make_mshab(task, render=render, **kw)
+    else:
+        raw, steps = make_raw(resolve_task(task), render=render, **kw), MAX_EPISODE_STEPS
+    env = IncomEnv(raw, n_points=n_points, render=render, max_episode_steps=steps)
+    if seed is not None:
+        env.reset(seed=seed)
+    return env
