@@ -1,3 +1,5 @@
+import pickle
+
 import h5py
 import numpy as np
 import pytest
@@ -69,6 +71,29 @@ def test_point_sampling_deterministic_per_seed_and_index(demo_h5):
     assert not torch.equal(a[7]["point_cloud"], c[7]["point_cloud"])
 
 
+def test_gzip_block_cache_returns_the_stored_frames(make_h5):
+    path = make_h5("gz.h5", lengths=(30,), compression="gzip")
+    with h5py.File(path) as f:
+        rgb, depth = f["traj_0/obs/sensor_data/fetch_head/rgb"], f["traj_0/obs/sensor_data/fetch_hand/depth"]
+        assert rgb.chunks[0] > 1  # several frames per chunk, as RecordEpisode writes them
+        rgb, depth = rgb[:], depth[:]
+    for cache_mb in (0, 0.01, 64):  # off, evicting every few blocks, everything cached
+        ds = ManiSkillH5Dataset([path], n_points=16, cache_mb=cache_mb)
+        for t in (29, 0, 5, 17, 16, 3, 29):
+            s = ds[t]
+            np.testing.assert_array_equal(s["images"][0].numpy(), rgb[t].transpose(2, 0, 1))
+            np.testing.assert_allclose(s["depth"][1].numpy(), depth[t, ..., 0] / 1000.0)
+    assert 0 < ds._blocks.nbytes <= 64 * 2**20
+
+
+def test_pickled_dataset_reads_the_same(demo_h5):
+    ds = ManiSkillH5Dataset([demo_h5], n_points=32)
+    before = ds[9]
+    clone = pickle.loads(pickle.dumps(ds))  # what spawn-started workers get
+    for k, v in clone[9].items():
+        torch.testing.assert_close(v, before[k], rtol=0, atol=0, msg=k)
+
+
 def test_privileged_keys_never_in_policy_obs(demo_h5):
     before = ManiSkillH5Dataset([demo_h5])[3]
     with h5py.File(demo_h5, "a") as f:
@@ -111,7 +136,7 @@ def test_folders_success_only_and_make_dataset(make_h5, tmp_path):
 
 
 def test_make_dataset_dispatches_lerobot_folders(tmp_path, monkeypatch):
-    import incom.data.lerobot_v3 as lerobot_v3
+    from incom.data import lerobot_v3
 
     calls = []
     monkeypatch.setattr(lerobot_v3, "LeRobotDataset", lambda root, **kw: calls.append((root, kw)) or kw)

@@ -139,7 +139,7 @@ class ManiSkillH5Dataset(Dataset):
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
-                 success_only: bool = False, pad: str = "last", cache_mb: int = 256):
+                 success_only: bool = False, pad: str = "last", cache_mb: float = 256):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
         self.files = find_h5_files(paths)
@@ -257,7 +257,7 @@ class ManiSkillH5Dataset(Dataset):
         """Reset handles and caches in a new process: inherited h5py handles are not fork-safe."""
         if self._pid != os.getpid():
             self._handles, self._members, self._pid = {}, {}, os.getpid()
-            self._blocks = _BlockCache(self.cache_mb * 2**20)
+            self._blocks = _BlockCache(int(self.cache_mb * 2**20))
 
     def _file(self, file_idx: int) -> h5py.File:
         self._process_state()
