@@ -206,3 +206,18 @@ def test_short_episodes_and_sidecar_mismatch(make_h5):
     edit(path, lambda f: (f.__delitem__("traj_1/actions"), f.create_dataset("traj_1/actions", data=np.zeros((11, 13)))))
     with pytest.raises(ValueError, match=r"short.h5 traj_1: 11 actions but the sidecar says elapsed_steps=12"):
         ManiSkillH5Dataset([path])
+
+
+def test_bad_paths_and_sidecar_name_the_file(make_h5, tmp_path):
+    with pytest.raises(ValueError, match="nowhere.h5: no such file or folder"):
+        ManiSkillH5Dataset([tmp_path / "nowhere.h5"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="empty: folder contains no .h5 files"):
+        ManiSkillH5Dataset([tmp_path / "empty"])
+    path = make_h5("side.h5", lengths=(3,))
+    path.with_suffix(".json").write_text("{not json")
+    with pytest.raises(ValueError, match="side.json: not a ManiSkill trajectory sidecar"):
+        ManiSkillH5Dataset([path])
+    path.with_suffix(".json").write_text('{"episodes": [{"episode_id": 0}, {"episode_id": 7}]}')
+    with pytest.raises(ValueError, match=r"side.h5: sidecar lists episodes missing from the h5 file: \['traj_7'\]"):
+        ManiSkillH5Dataset([path])

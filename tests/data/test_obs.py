@@ -95,3 +95,10 @@ def test_missing_camera_names_it_and_the_present_ones(synth):
         convert_obs(raw)
     with pytest.raises(ValueError, match="qvel"):
         convert_obs({"agent": {"qpos": np.zeros(15)}, "sensor_data": {}, "sensor_param": {}})
+
+
+def test_cameras_of_different_sizes_are_rejected(synth):
+    raw = raw_obs(synth)
+    raw["sensor_data"]["fetch_hand"] = {"rgb": np.zeros((16, 16, 3), np.uint8), "depth": np.ones((16, 16, 1), np.int16)}
+    with pytest.raises(ValueError, match="different image shapes"):
+        convert_obs(raw)
