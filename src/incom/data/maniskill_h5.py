@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged
 from incom.data.stats import RunningStats, load_stats, save_stats
-from incom.data.windows import EpisodeIndex, split_window, window_bounds
+from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
 
 # h5py raises these for truncated/corrupt files and missing members.
 _H5_ERRORS = (OSError, RuntimeError, KeyError, TypeError)
@@ -133,6 +133,7 @@ class ManiSkillH5Dataset(Dataset):
     action (``pad="last"``) with ``action_mask`` False. Episodes shorter than ``min_episode_length`` actions raise
     (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index comes from
     group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe workers).
+    ``success_only`` keeps episodes whose sidecar ``success`` (else last h5 ``success`` value) is true.
     Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
     gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
     """
@@ -142,6 +143,8 @@ class ManiSkillH5Dataset(Dataset):
                  success_only: bool = False, pad: str = "last", cache_mb: float = 256):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
+        if pad not in PAD_MODES:
+            raise ValueError(f"pad must be one of {PAD_MODES}, got {pad!r}")
         self.files = find_h5_files(paths)
         self.history, self.horizon, self.n_points = history, horizon, n_points
         self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
