@@ -4,6 +4,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from incom.model import sparse_conv
 from incom.model.sparse_conv import (SparseConv3d, SparseTensor, SubmanifoldConv3d, decode_keys, encode_keys,
                                      kernel_map, voxelize)
 
@@ -140,3 +141,15 @@ def test_voxelize_rejects_bad_input():
         voxelize(torch.zeros(4, 3), torch.zeros(4, 1), None, 0.05)
     with pytest.raises(ValueError, match="NaN"):
         voxelize(torch.full((1, 2, 3), float("nan")), torch.zeros(1, 2, 1), None, 0.05)
+
+
+def test_dense_table_and_binary_search_agree(monkeypatch):
+    x = random_sparse(B=2, extent=5, density=0.3, seed=3)
+    fast = kernel_map(x, 3)
+    monkeypatch.setattr(sparse_conv, "DENSE_TABLE_CELLS", 0)  # force the binary-search path
+    slow = kernel_map(SparseTensor(x.coords, x.feats, stride=1, batch_size=2), 3)  # fresh cache
+    assert fast[2] == slow[2]
+    assert torch.equal(fast[0], slow[0]) and torch.equal(fast[1], slow[1])
+    dup = SparseTensor(torch.tensor([[0, 1, 2, 3], [0, 1, 2, 3]]), torch.zeros(2, 1), stride=1, batch_size=1)
+    with pytest.raises(ValueError, match="duplicate"):
+        kernel_map(dup, 3)

@@ -51,12 +51,21 @@ class SparseTensor:
         return SparseTensor(self.coords, feats, self.stride, self.batch_size, self.kmaps)
 
 
+def check_coords(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Raise if any coordinate is outside what the keys can hold; return the per-axis (min, max) of (b, x, y, z)."""
+    lo, hi = coords.aminmax(dim=0)
+    if int(lo[1:].min()) < -COORD_LIMIT or int(hi[1:].max()) > COORD_LIMIT:
+        raise ValueError(f"voxel coordinates exceed +-{COORD_LIMIT}: use a larger voxel_size or recentre the cloud")
+    if int(lo[0]) < 0 or int(hi[0]) >= MAX_BATCH:
+        raise ValueError(f"batch indices must be in 0..{MAX_BATCH - 1}, got {int(lo[0])}..{int(hi[0])}")
+    return lo, hi
+
+
 def encode_keys(coords: torch.Tensor) -> torch.Tensor:
     """(L, 4) int64 coords -> (L,) int64 keys, ordered batch-major then x, y, z (so sorting groups samples)."""
-    xyz = coords[:, 1:]
-    if xyz.numel() and int(xyz.abs().max()) > COORD_LIMIT:
-        raise ValueError(f"voxel coordinates exceed +-{COORD_LIMIT}: use a larger voxel_size or recentre the cloud")
-    s = xyz + _OFFSET
+    if coords.numel():
+        check_coords(coords)
+    s = coords[:, 1:] + _OFFSET
     return (coords[:, 0] << (3 * _BITS)) | (s[:, 0] << (2 * _BITS)) | (s[:, 1] << _BITS) | s[:, 2]
 
 
@@ -100,6 +109,45 @@ def _kernel_offsets(kernel_size: int, device: torch.device) -> torch.Tensor:
     return torch.tensor(list(itertools.product(r, r, r)), dtype=torch.int64, device=device) - kernel_size // 2
 
 
+def _lookup_dense(coords: torch.Tensor, off: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                  cells_limit: int) -> torch.Tensor | None:
+    """(K, L) index of the site at ``coords + off`` (-1 if empty) via a dense table over the padded bounding box.
+
+    Returns None when the box is too large (far-flung outliers); the table is a flat int32 array of
+    ``n_batches * box`` cells, padded by the kernel radius so every query stays in-bounds and inside its sample.
+    """
+    r = int(off.abs().max())
+    size = (hi[1:] - lo[1:] + 1 + 2 * r).tolist()
+    cells = (int(hi[0]) + 1) * size[0] * size[1] * size[2]
+    if cells > cells_limit:
+        return None
+    st = torch.tensor([size[0] * size[1] * size[2], size[1] * size[2], size[2], 1], device=coords.device)
+    local = torch.cat((coords[:, :1], coords[:, 1:] - lo[1:] + r), dim=1)
+    flat = (local * st).sum(dim=1)
+    table = torch.full((cells,), -1, dtype=torch.int32, device=coords.device)
+    sites = torch.arange(coords.shape[0], dtype=torch.int32, device=coords.device)
+    table[flat] = sites
+    if not torch.equal(table[flat], sites):
+        raise ValueError("SparseTensor.coords contain duplicate sites")
+    return table[flat[None, :] + (off * st[1:]).sum(dim=1)[:, None]].long()
+
+
+def _lookup_sorted(coords: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
+    """Same as :func:`_lookup_dense` for any extent: binary search of neighbour keys in the sorted site keys."""
+    keys = encode_keys(coords)
+    order = torch.argsort(keys)
+    sorted_keys = keys[order]
+    if bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
+        raise ValueError("SparseTensor.coords contain duplicate sites")
+    deltas = (off[:, 0] << (2 * _BITS)) + (off[:, 1] << _BITS) + off[:, 2]
+    query = keys[None, :] + deltas[:, None]
+    pos = torch.searchsorted(sorted_keys, query).clamp_(max=keys.numel() - 1)
+    return torch.where(sorted_keys[pos] == query, order[pos], -1)
+
+
+DENSE_TABLE_CELLS = 1 << 24  # 64 MB of int32 at most; beyond it the binary search is used
+
+
 def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
     """Neighbour pairs of a submanifold conv, grouped by kernel offset (centre offset excluded).
 
@@ -108,24 +156,18 @@ def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.T
     """
     if kernel_size in x.kmaps:
         return x.kmaps[kernel_size]
-    keys = encode_keys(x.coords)
-    if keys.numel() == 0:
-        empty = keys.new_zeros(0)
-        return empty, empty, [0] * (kernel_size ** 3 - 1)
-    order = torch.argsort(keys)
-    sorted_keys = keys[order]
-    if sorted_keys.numel() > 1 and bool((sorted_keys[1:] == sorted_keys[:-1]).any()):
-        raise ValueError("SparseTensor.coords contain duplicate sites")
-    off = _kernel_offsets(kernel_size, keys.device)
+    off = _kernel_offsets(kernel_size, x.coords.device)
     off = off[(off != 0).any(dim=1)]
-    deltas = (off[:, 0] << (2 * _BITS)) + (off[:, 1] << _BITS) + off[:, 2]
-    query = keys[None, :] + deltas[:, None]  # (K-1, L): key of the neighbour at each offset
-    pos = torch.searchsorted(sorted_keys, query).clamp_(max=keys.numel() - 1)
-    found = sorted_keys[pos] == query
-    k_idx, out_idx = found.nonzero(as_tuple=True)  # row-major: grouped by offset
-    in_idx = order[pos[k_idx, out_idx]]
+    if x.coords.shape[0] == 0:
+        empty = x.coords.new_zeros(0)
+        return empty, empty, [0] * off.shape[0]
+    lo, hi = check_coords(x.coords)
+    nbr = _lookup_dense(x.coords, off, lo, hi, DENSE_TABLE_CELLS)
+    if nbr is None:
+        nbr = _lookup_sorted(x.coords, off)
+    k_idx, out_idx = (nbr >= 0).nonzero(as_tuple=True)  # row-major: grouped by offset
     counts = torch.bincount(k_idx, minlength=off.shape[0]).tolist()
-    x.kmaps[kernel_size] = (in_idx, out_idx, counts)
+    x.kmaps[kernel_size] = (nbr[k_idx, out_idx], out_idx, counts)
     return x.kmaps[kernel_size]
 
 
