@@ -4,8 +4,7 @@ Defaults follow the paper (App. Table "Training hyperparameters"): Adam, lr 1e-4
 decay over the run, batch 64, 100k steps. The loss weights (lambda_scale/align/ent) live in the policy config.
 Gradient clipping at norm 1.0 is our choice (the paper does not say). ``--resume`` continues from the newest
 checkpoint with the same weights, optimiser, scheduler, EMA, RNG and data position, so a killed and resumed run
-ends bit-identical to an uninterrupted one (CPU, DataLoader ``num_workers=0``; with workers the batches are the
-same but per-item random augmentation inside worker processes is re-seeded at each resume).
+ends bit-identical to an uninterrupted one (CPU; also with DataLoader workers when items are deterministic per index, as ``ManiSkillH5Dataset``'s are).
 
 Multi-GPU: ``accelerate launch -m incom train ...``; ``--batch-size`` is the global batch, split over processes.
 """
@@ -26,7 +25,7 @@ from incom.checkpoint import latest_checkpoint, load_trainer_state, rng_state, s
 
 PAPER_WARMUP = 1000
 # Settings that may change on --resume; every other one must match the run's train_config.json.
-RESUME_MUTABLE = {"steps", "save_every", "keep", "log_every", "num_workers", "resume", "mixed_precision"}
+RESUME_MUTABLE = {"out", "steps", "save_every", "keep", "log_every", "num_workers", "resume", "mixed_precision"}
 SCALE_NAMES = ("w_S", "w_M", "w_D")
 
 
@@ -100,6 +99,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), default=None,
                    help="default: whatever `accelerate launch` / its config says")
+    p.add_argument("--find-unused-parameters", action="store_true",
+                   help="multi-GPU: let DDP skip parameters a step does not use (slower)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
 
 
@@ -231,7 +232,7 @@ def main(args: argparse.Namespace) -> int:
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
     acc = Accelerator(mixed_precision=args.mixed_precision,
-                      kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+                      kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=args.find_unused_parameters)])
     set_seed(args.seed, device_specific=True)
     state = load_trainer_state(ckpt) if ckpt is not None else None
     start = state["step"] if state is not None else 0
