@@ -34,9 +34,22 @@ def action_value(episode: int, t: np.ndarray, A: int) -> np.ndarray:
     return (episode * 100 + np.asarray(t)[..., None] + np.arange(A) / 100).astype(np.float32)
 
 
+def root_state(root, T: int) -> np.ndarray:
+    """RecordEpisode's (T+1, 43) Fetch state rows for a fixed root (x, y, z, yaw): p, q (wxyz), then zeros."""
+    x, y, z, yaw = root
+    row = np.zeros(43, np.float32)
+    row[:7] = [x, y, z, math.cos(yaw / 2), 0, 0, math.sin(yaw / 2)]
+    return np.tile(row, (T + 1, 1))
+
+
 def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, cams=CAMS, sidecar: bool = True,
-                  successes=None, compression: str | None = None, seed: int = 0) -> Path:
-    """Write episodes of the given action counts in RecordEpisode layout (+ json sidecar); returns the path."""
+                  successes=None, compression: str | None = None, seed: int = 0, root=None,
+                  record_root: bool = True) -> Path:
+    """Write episodes of the given action counts in RecordEpisode layout (+ json sidecar); returns the path.
+
+    Cameras sit 1.0 / 1.1 m above the base looking along its heading; ``root`` = (x, y, z, yaw) moves the robot's
+    articulation root (recorded in env_states unless ``record_root`` is False).
+    """
     rng = np.random.default_rng(seed)
     path = Path(path)
     episodes = []
@@ -52,14 +65,20 @@ def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, ca
             g["obs/extra/obj_pose_wrt_base"] = rng.normal(size=(T + 1, 7)).astype(np.float32)
             g["obs/extra/goal_pos_wrt_base"] = rng.normal(size=(T + 1, 3)).astype(np.float32)
             g["obs/extra/is_grasped"] = rng.random(T + 1) > 0.5
+            rx, ry, rz, ryaw = root or (0.0, 0.0, 0.0, 0.0)
+            if root is not None and record_root:
+                g["env_states/articulations/fetch"] = root_state(root, T)
+            heading = qpos[:, 2] + ryaw
+            base_xy = np.stack([rx + math.cos(ryaw) * qpos[:, 0] - math.sin(ryaw) * qpos[:, 1],
+                                ry + math.sin(ryaw) * qpos[:, 0] + math.cos(ryaw) * qpos[:, 1]], axis=1)
             for cam_i, cam in enumerate(cams):
                 g.create_dataset(f"obs/sensor_data/{cam}/rgb", compression=compression,
                                  data=rng.integers(0, 256, (T + 1, img, img, 3), dtype=np.uint8))
                 g.create_dataset(f"obs/sensor_data/{cam}/depth", compression=compression,
                                  data=rng.integers(300, 3000, (T + 1, img, img, 1)).astype(np.int16))
-                cam_pos = np.stack([qpos[:, 0], qpos[:, 1], np.full(T + 1, 1.0 + 0.1 * cam_i)], axis=1)
+                cam_pos = np.concatenate([base_xy, np.full((T + 1, 1), rz + 1.0 + 0.1 * cam_i)], axis=1)
                 g[f"obs/sensor_param/{cam}/extrinsic_cv"] = np.stack(
-                    [look_forward_extrinsic(p, y) for p, y in zip(cam_pos, qpos[:, 2])]).astype(np.float32)
+                    [look_forward_extrinsic(p, y) for p, y in zip(cam_pos, heading)]).astype(np.float32)
                 g[f"obs/sensor_param/{cam}/intrinsic_cv"] = np.broadcast_to(intrinsic(img), (T + 1, 3, 3)).astype(
                     np.float32)
                 g[f"obs/sensor_param/{cam}/cam2world_gl"] = np.broadcast_to(np.eye(4), (T + 1, 4, 4))

@@ -34,11 +34,26 @@ def test_sample_exact_values(demo_h5, synth):
         np.testing.assert_array_equal(s["proprio"].numpy(), proprio)
         np.testing.assert_array_equal(s["images"][1].numpy(), g["sensor_data/fetch_hand/rgb"][3].transpose(2, 0, 1))
         np.testing.assert_allclose(s["depth"][0].numpy(), g["sensor_data/fetch_head/depth"][3, ..., 0] / 1000.0)
-    # Synthetic cameras sit 1.0 / 1.1 m above the base looking along its heading (OpenCV axes).
+    assert_cameras_on_base(s["cam_to_base"])
+
+
+def assert_cameras_on_base(cam_to_base):
+    """Synthetic cameras sit 1.0 / 1.1 m above the base looking along its heading (OpenCV axes)."""
     R = np.array([[0, 0, 1], [-1, 0, 0], [0, -1, 0]], np.float32)
     for v, height in enumerate((1.0, 1.1)):
-        np.testing.assert_allclose(s["cam_to_base"][v, :3, :3].numpy(), R, atol=1e-5)
-        np.testing.assert_allclose(s["cam_to_base"][v, :3, 3].numpy(), [0, 0, height], atol=1e-5)
+        np.testing.assert_allclose(cam_to_base[v, :3, :3].numpy(), R, atol=1e-5)
+        np.testing.assert_allclose(cam_to_base[v, :3, 3].numpy(), [0, 0, height], atol=1e-5)
+
+
+def test_moved_robot_root_from_env_states_or_default(make_h5):
+    root = (-1.0, 0.5, 0.02, 0.7)
+    recorded = ManiSkillH5Dataset([make_h5("rec.h5", lengths=(4,), root=root)], n_points=16)
+    assert_cameras_on_base(recorded[2]["cam_to_base"])
+    path = make_h5("norec.h5", lengths=(4,), root=root, record_root=False)
+    q = [np.cos(root[3] / 2), 0, 0, np.sin(root[3] / 2)]
+    assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16, default_root_pose=[*root[:3], *q])[2]["cam_to_base"])
+    with pytest.raises(AssertionError):  # assuming the root at the origin would misplace the cameras
+        assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16)[2]["cam_to_base"])
 
 
 def test_window_padding_at_episode_edges(demo_h5, synth):

@@ -102,3 +102,17 @@ def test_cameras_of_different_sizes_are_rejected(synth):
     raw["sensor_data"]["fetch_hand"] = {"rgb": np.zeros((16, 16, 3), np.uint8), "depth": np.ones((16, 16, 1), np.int16)}
     with pytest.raises(ValueError, match="different image shapes"):
         convert_obs(raw)
+
+
+def test_root_pose_moves_the_base_frame(synth):
+    # Root at (1, 2) turned +90°, base joints at the origin: the same world camera as the default scene.
+    raw = raw_obs(synth)
+    raw["agent"]["qpos"][:3] = 0
+    half = math.pi / 4
+    as_pq = convert_obs(raw, root_pose=np.array([1.0, 2.0, 0, math.cos(half), 0, 0, math.sin(half)]))
+    expected = convert_obs(raw_obs(synth))["cam_to_base"]
+    np.testing.assert_allclose(as_pq["cam_to_base"], expected, atol=1e-5)
+    as_matrix = convert_obs(raw, root_pose=torch.eye(4)[None])
+    assert not np.allclose(as_matrix["cam_to_base"], expected, atol=1e-3)
+    with pytest.raises(ValueError, match="root_pose"):
+        convert_obs(raw, root_pose=np.zeros(6))

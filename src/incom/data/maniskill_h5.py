@@ -8,7 +8,8 @@ File layout read (one ``<name>.h5`` + optional ``<name>.json`` sidecar, as ``Rec
     traj_<k>/obs/sensor_data/<cam>/rgb               (T+1, H, W, 3) uint8
     traj_<k>/obs/sensor_data/<cam>/depth             (T+1, H, W, 1) int16/uint16 mm (or float metres)
     traj_<k>/obs/sensor_param/<cam>/{intrinsic_cv (T+1, 3, 3), extrinsic_cv (T+1, 3, 4)}
-    traj_<k>/success (T,) optional; rewards, env_states, ... ignored
+    traj_<k>/env_states/articulations/fetch          (T+1, 13+2D) optional: its [:7] is the robot root pose
+    traj_<k>/success (T,) optional; rewards, other env_states, ... ignored
     <name>.json: {"episodes": [{"episode_id": k, "elapsed_steps": T, "success": bool, ...}, ...]}
 """
 
@@ -31,6 +32,7 @@ from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged
 from incom.data.stats import RunningStats, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
 
+ROOT_STATE = "env_states/articulations/fetch"  # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
 # h5py raises these for truncated/corrupt files and missing members.
 _H5_ERRORS = (OSError, RuntimeError, KeyError, TypeError)
 
@@ -133,6 +135,8 @@ class ManiSkillH5Dataset(Dataset):
     action (``pad="last"``) with ``action_mask`` False. Episodes shorter than ``min_episode_length`` actions raise
     (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index comes from
     group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe workers).
+    The robot root pose (for cam_to_base) comes from the recorded env_states, else ``default_root_pose`` ((7,)
+    p+wxyz; e.g. ManiSkill's ReplicaCAD puts Fetch's root at (-1, 0, 0.02)), else identity.
     ``success_only`` keeps episodes whose sidecar ``success`` (else last h5 ``success`` value) is true.
     Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
     gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
@@ -140,7 +144,8 @@ class ManiSkillH5Dataset(Dataset):
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
-                 success_only: bool = False, pad: str = "last", cache_mb: float = 256):
+                 success_only: bool = False, pad: str = "last", cache_mb: float = 256,
+                 default_root_pose: Sequence[float] | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
         if pad not in PAD_MODES:
@@ -158,6 +163,7 @@ class ManiSkillH5Dataset(Dataset):
                              + (" (success_only=True kept none)" if success_only else ""))
         self.index = EpisodeIndex([ep.length for ep in self.episodes])
         self.cache_mb = cache_mb
+        self.default_root_pose = None if default_root_pose is None else np.asarray(default_root_pose, np.float64)
         self._pid: int | None = None
         self._process_state()
 
@@ -221,6 +227,10 @@ class ManiSkillH5Dataset(Dataset):
             if n != T + 1:
                 raise ValueError(f"{where}: obs/{name} has {n} steps but there are {T} actions "
                                  f"(expected {T + 1} observations)")
+        root = g.get(ROOT_STATE)
+        if root is not None and (not isinstance(root, h5py.Dataset) or root.ndim != 2 or root.shape[0] != T + 1
+                                 or root.shape[1] < 7):
+            raise ValueError(f"{where}: {ROOT_STATE} has shape {getattr(root, 'shape', None)}, expected ({T + 1}, >=7)")
         self._check_layout(layout, where)
         if self.success_only and not self._succeeded(g, meta, where):
             return None
@@ -283,6 +293,8 @@ class ManiSkillH5Dataset(Dataset):
                       for kind, k in (("data", "rgb"), ("data", "depth"), ("param", "intrinsic_cv"),
                                       ("param", "extrinsic_cv"))]
             members = {n: g["obs"][n] for n in names} | {"actions": g["actions"]}
+            if ROOT_STATE in g:
+                members["root_state"] = g[ROOT_STATE]
             self._members[key] = {n: (d, d.chunks[0] if d.chunks and d.compression else 1)
                                   for n, d in members.items()}
         return self._members[key]
@@ -295,7 +307,7 @@ class ManiSkillH5Dataset(Dataset):
     def _read_obs(self, ep: _Episode, t: int) -> dict:
         raw: dict = {}
         for name, (d, rows) in self._episode_members(ep).items():
-            if name == "actions":
+            if name in ("actions", "root_state"):
                 continue
             *parents, leaf = name.split("/")
             node = raw
@@ -315,12 +327,14 @@ class ManiSkillH5Dataset(Dataset):
         lo, hi = window_bounds(t, ep.length, self.history, self.horizon)
         try:
             raw = self._read_obs(ep, t)
-            chunk = np.asarray(self._episode_members(ep)["actions"][0][lo:hi], dtype=np.float32)
+            members = self._episode_members(ep)
+            chunk = np.asarray(members["actions"][0][lo:hi], dtype=np.float32)
+            root = members["root_state"][0][t, :7] if "root_state" in members else self.default_root_pose
         except _H5_ERRORS as ex:
             raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
         try:
             sample = convert_obs(raw, n_points=self.n_points, generator=self._generator(int(index)),
-                                 cameras=self.cameras)
+                                 cameras=self.cameras, root_pose=root)
         except ValueError as ex:
             raise ValueError(f"{where}: {ex}") from ex
         sample.update(split_window(chunk, t, ep.length, self.history, self.horizon, pad=self.pad))

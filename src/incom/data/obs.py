@@ -48,21 +48,38 @@ def _get(d: Mapping, key: str, where: str) -> Any:
     return d[key]
 
 
-def base_pose_matrix(qpos: np.ndarray) -> np.ndarray:
-    """(4, 4) base -> world from the mobile base's virtual joints qpos[:3] = (x, y, yaw), base at z = 0."""
+def root_pose_matrix(root_pose: Any) -> np.ndarray:
+    """(4, 4) from a (4, 4) matrix or a ManiSkill (7,) pose p (xyz) + q (wxyz), optional batch dim 1."""
+    a = root_pose.detach().cpu().numpy() if isinstance(root_pose, torch.Tensor) else np.asarray(root_pose)
+    a = a.astype(np.float64).reshape(-1)
+    if a.size == 16:
+        return a.reshape(4, 4)
+    if a.size != 7:
+        raise ValueError(f"root_pose must be (4, 4) or (7,) p+wxyz, got {np.shape(root_pose)}")
+    w, x, y, z = a[3:] / np.linalg.norm(a[3:])
+    T = np.eye(4)
+    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+    T[:3, 3] = a[:3]
+    return T
+
+
+def base_pose_matrix(qpos: np.ndarray, root_pose: Any = None) -> np.ndarray:
+    """(4, 4) base -> world: the articulation root (identity if None) times the base joints (x, y, yaw) = qpos[:3]."""
     x, y, yaw = (float(v) for v in qpos[:3])
     c, s = np.cos(yaw), np.sin(yaw)
     T = np.eye(4)
     T[:2, :2] = [[c, -s], [s, c]]
     T[:2, 3] = (x, y)
-    return T
+    return T if root_pose is None else root_pose_matrix(root_pose) @ T
 
 
-def camera_to_base(extrinsic_cv: np.ndarray, qpos: np.ndarray) -> np.ndarray:
-    """(4, 4) OpenCV camera -> base from the (3, 4) world -> camera extrinsic and the base joints."""
+def camera_to_base(extrinsic_cv: np.ndarray, qpos: np.ndarray, root_pose: Any = None) -> np.ndarray:
+    """(4, 4) OpenCV camera -> base from the (3, 4) world -> camera extrinsic and the base pose."""
     world_to_cam = np.eye(4)
     world_to_cam[:3, :] = extrinsic_cv
-    return np.linalg.inv(base_pose_matrix(qpos)) @ np.linalg.inv(world_to_cam)
+    return np.linalg.inv(base_pose_matrix(qpos, root_pose)) @ np.linalg.inv(world_to_cam)
 
 
 def flatten_extra(extra: Mapping, prefix: str = "") -> list[tuple[str, np.ndarray]]:
@@ -91,9 +108,11 @@ def depth_to_metres(depth: np.ndarray) -> np.ndarray:
 
 
 def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator | None = None,
-                cameras: tuple[str, ...] = DEFAULT_CAMERAS) -> dict[str, np.ndarray]:
+                cameras: tuple[str, ...] = DEFAULT_CAMERAS, root_pose: Any = None) -> dict[str, np.ndarray]:
     """One ManiSkill3 ``rgb+depth`` step (numpy or torch, optional leading batch dim 1) -> schema fields (numpy).
 
+    ``root_pose`` is the robot articulation root's world pose (``robot.pose``; (7,) p+wxyz or (4, 4)); None means
+    identity, i.e. qpos[:3] is the base's world pose (our scenes; ManiSkill's tabletop/ReplicaCAD scenes move the root).
     Returns images (V,3,H,W) uint8, depth (V,H,W) metres, intrinsics (V,3,3), cam_to_base (V,4,4),
     point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` and proprio (S,) =
     concat(qpos, qvel, non-privileged extra values in sorted key order).
@@ -115,7 +134,7 @@ def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator |
         depths.append(depth_to_metres(depth[..., 0]))
         Ks.append(_np(_get(param, "intrinsic_cv", f"sensor_param/{cam}/"), 2, f"sensor_param/{cam}/intrinsic_cv"))
         ext = _np(_get(param, "extrinsic_cv", f"sensor_param/{cam}/"), 2, f"sensor_param/{cam}/extrinsic_cv")
-        poses.append(camera_to_base(ext.astype(np.float64), qpos))
+        poses.append(camera_to_base(ext.astype(np.float64), qpos, root_pose))
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
         raise ValueError(f"cameras {cameras} have different image shapes {sorted(shapes)}; fusion needs one size")
