@@ -119,13 +119,12 @@ def test_reset_clears_history_and_depth_is_fused_into_points(server, policy):
         np.testing.assert_allclose(c.infer(obs)["actions"], first, atol=1e-6)
 
 
-def test_resolve_policy_dir_accepts_run_and_policy_dirs(tmp_path, policy):
-    pol = policy.save(tmp_path / "run" / "checkpoints" / "step_0000005" / "policy")
-    (tmp_path / "run" / "checkpoints" / "last").symlink_to("step_0000005")
-    assert resolve_policy_dir(tmp_path / "run") == tmp_path / "run/checkpoints/last/policy"
+def test_resolve_policy_dir_accepts_policy_dirs_and_rejects_others(tmp_path, policy):
+    pol = policy.save(tmp_path / "policy")
     assert resolve_policy_dir(pol) == pol
-    with pytest.raises(ValueError, match="neither a policy dir"):
-        resolve_policy_dir(tmp_path)
+    assert resolve_policy_dir(tmp_path) == pol  # a checkpoint-style dir holding policy/
+    with pytest.raises(ValueError, match="neither a saved policy"):
+        resolve_policy_dir(tmp_path / "policy" / "nothing")
 
 
 def test_cli_serves_and_stops_cleanly_on_sigterm(tmp_path, policy):

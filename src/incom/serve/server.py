@@ -23,7 +23,7 @@ from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
 from incom.history import ActionHistory
-from incom.policies.base import CONFIG_FILE, Policy
+from incom.policies.base import Policy
 from incom.serve.obs import build_batch
 from incom.serve.wire import packb, unpackb
 
@@ -32,12 +32,9 @@ DEFAULT_IMAGE_SIZE, DEFAULT_POINTS = 128, 1024
 
 
 def resolve_policy_dir(run: str | Path) -> Path:
-    """``--run`` may be a policy dir (has config.json), a checkpoint dir, or a run dir (uses checkpoints/last)."""
-    run = Path(run)
-    for cand in (run, run / "policy", run / "checkpoints" / "last" / "policy", run / "checkpoints" / "last"):
-        if (cand / CONFIG_FILE).is_file():
-            return cand
-    raise ValueError(f"{run} is neither a policy dir (with {CONFIG_FILE}) nor a run dir with checkpoints/last")
+    """``--run`` may be a policy dir (has config.json), a checkpoint dir, or a run dir (newest checkpoint)."""
+    from incom.checkpoint import latest_policy_dir
+    return latest_policy_dir(run)
 
 
 def _config_value(config, names: tuple[str, ...], default):
@@ -135,20 +132,30 @@ class PolicyServer:
         except ConnectionClosed:
             pass
 
-    async def _reply(self, history: ActionHistory, frame) -> dict:
+    def process(self, history: ActionHistory, msg) -> dict:
+        """One decoded request -> its reply map; bad input becomes ``{"error": ...}``, never an exception."""
         try:
-            if isinstance(frame, str):
-                raise ValueError("expected a binary msgpack frame, got a text frame")
-            batch, reply = self.prepare(history, unpackb(frame))
+            batch, reply = self.prepare(history, msg)
             if batch is None:
                 return reply
-            actions, infer_ms = await asyncio.to_thread(self.infer, batch)  # keeps the event loop responsive
+            actions, infer_ms = self.infer(batch)
             return {"actions": actions, "server_timing": {"infer_ms": infer_ms, **reply}}
         except ValueError as e:
             return {"error": str(e)}
         except Exception as e:  # a policy bug must not kill the connection or the server
             log.exception("inference failed")
             return {"error": f"inference failed: {type(e).__name__}: {e}"}
+
+    async def _reply(self, history: ActionHistory, frame) -> dict:
+        if isinstance(frame, str):
+            return {"error": "expected a binary msgpack frame, got a text frame"}
+        try:
+            msg = unpackb(frame)
+        except ValueError as e:
+            return {"error": str(e)}
+        # All torch work (batch building too) runs in the worker: the event loop stays responsive, and one
+        # thread doing torch ops avoids two OpenMP pools spinning against each other on small CPUs.
+        return await asyncio.to_thread(self.process, history, msg)
 
     @staticmethod
     def _healthz(connection, request):

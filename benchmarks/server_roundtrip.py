@@ -1,0 +1,95 @@
+"""Policy-server round-trip overhead on loopback: median (client round trip - server infer_ms).
+
+Obs sizes follow the tiny preset: 2 x 3x128x128 uint8 images, 2 x 128x128 depth, 1024 points (+rgb, mask),
+proprio, cameras' K and pose; the reply is a (Tp, A) chunk. The policy is a stand-in that returns zeros, so
+the number isolates serialisation + socket + server bookkeeping (what the goal, <= 5 ms, is about).
+
+    .venv/bin/python benchmarks/server_roundtrip.py [--n 200] [--policy incom]   # --policy: also time a real one
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+
+import numpy as np
+import torch
+from tqdm import trange
+
+from incom.client import PolicyClient
+from incom.config import PolicyConfig
+from incom.policies.base import Policy, register_policy
+from incom.serve.server import PolicyServer, ServerThread
+from incom.testing import random_batch
+
+
+@register_policy("bench_zeros")
+class ZerosPolicy(Policy):
+    """Returns zeros instantly (after validating the batch like any policy)."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        self.dummy = torch.nn.Parameter(torch.zeros(1))
+
+    def forward(self, batch):
+        raise NotImplementedError("benchmark stand-in: inference only")
+
+    def predict_action_chunk(self, obs, generator=None):
+        B = self.validate(obs)
+        return torch.zeros(B, self.config.horizon, self.config.action_dim)
+
+
+def make_obs(img: int, n_points: int, S: int) -> dict:
+    b = random_batch(1, N=n_points, V=2, img=img, S=S, with_targets=False)
+    return {k: b[k][0].numpy() for k in ("images", "depth", "intrinsics", "cam_to_base", "point_cloud", "point_rgb",
+                                         "point_mask", "proprio")}
+
+
+def measure(policy: Policy, n: int, img: int, n_points: int) -> dict:
+    server = PolicyServer(policy)
+    server.image_size, server.n_points = img, n_points
+    server.warmup(1)
+    obs = make_obs(img, n_points, policy.config.proprio_dim)
+    executed = np.zeros((1, policy.config.action_dim), np.float32)
+    rtt, infer, prep = [], [], []
+    with ServerThread(server) as t, PolicyClient("127.0.0.1", t.port) as c:
+        for i in trange(n + 10, desc=policy.name, file=sys.stderr):
+            t0 = time.perf_counter()
+            reply = c.infer(obs, executed_actions=executed)
+            dt = (time.perf_counter() - t0) * 1e3
+            if i >= 10:  # first calls warm the socket and allocator
+                rtt.append(dt)
+                infer.append(reply["server_timing"]["infer_ms"])
+                prep.append(reply["server_timing"]["prep_ms"])
+    over = [r - i for r, i in zip(rtt, infer)]
+    nbytes = sum(v.nbytes for v in obs.values())
+    return {"policy": policy.name, "request_kb": nbytes / 1024, "rtt_ms": statistics.median(rtt),
+            "infer_ms": statistics.median(infer), "prep_ms": statistics.median(prep),
+            "overhead_ms": statistics.median(over), "overhead_p90_ms": float(np.percentile(over, 90))}
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--n", type=int, default=200)
+    p.add_argument("--img", type=int, default=128)
+    p.add_argument("--points", type=int, default=1024)
+    p.add_argument("--policy", default=None, help="also measure this registered policy's tiny preset")
+    args = p.parse_args()
+    cfg = PolicyConfig(proprio_dim=30)
+    results = [measure(ZerosPolicy(cfg).eval(), args.n, args.img, args.points)]
+    if args.policy:
+        from incom.policies import make_policy
+        results.append(measure(make_policy(args.policy, "tiny").eval(), max(args.n // 10, 5), args.img, args.points))
+    for r in results:
+        print(f"{r['policy']:>12}: request {r['request_kb']:.0f} KiB  rtt {r['rtt_ms']:.2f} ms  "
+              f"infer {r['infer_ms']:.2f} ms  prep {r['prep_ms']:.2f} ms  "
+              f"overhead (rtt - infer) median {r['overhead_ms']:.2f} ms, p90 {r['overhead_p90_ms']:.2f} ms")
+    ok = results[0]["overhead_ms"] <= 5.0
+    print(f"goal: overhead <= 5 ms over infer_ms on loopback: {'met' if ok else 'NOT met'}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
