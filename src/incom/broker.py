@@ -93,10 +93,13 @@ class ActionChunkBroker:
         return action
 
     def run(self, get_obs: Callable[[], dict], send_action: Callable[[np.ndarray], None], n_steps: int,
-            sleep: Callable[[float], None] = time.sleep) -> None:
-        """Drive the robot for ``n_steps`` ticks at ``control_hz`` (absolute deadlines, so jitter does not add up)."""
+            sleep: Callable[[float], None] = time.sleep, stop: Callable[[], bool] = lambda: False) -> int:
+        """Drive the robot for up to ``n_steps`` ticks at ``control_hz`` (absolute deadlines, so jitter does not
+        add up), ending early once ``stop()`` is true; returns the ticks run."""
         period, t_next = 1.0 / self.control_hz, self.clock()
-        for _ in range(n_steps):
+        for step in range(n_steps):
+            if stop():
+                return step
             send_action(self.step(get_obs()))
             t_next += period
             delay = t_next - self.clock()
@@ -104,6 +107,7 @@ class ActionChunkBroker:
                 sleep(delay)
             else:
                 t_next = self.clock()  # fell behind: restart the schedule instead of bursting
+        return n_steps
 
     def close(self) -> None:
         if self._pool is not None:

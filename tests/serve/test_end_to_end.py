@@ -17,14 +17,23 @@ CAMS = ("cam_high", "cam_left_wrist")
 POLICIES = ["serve_test_linear"] + (["incom"] if "incom" in available_policies() else [])
 
 
+@pytest.fixture
+def one_thread():
+    """Small models on 2 shared cores: OpenMP's spinning threads cost ~10x under load (measured)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.mark.parametrize("name", POLICIES)
-def test_cobot_magic_dataset_trains_20_steps_and_serves(tmp_path, name):
+def test_cobot_magic_dataset_trains_20_steps_and_serves(tmp_path, name, one_thread):
     data, run = tmp_path / "data", tmp_path / "run"
     write_synthetic_dataset(data, lengths=[10, 12], action_dim=16, proprio_dim=14, cameras=CAMS, image_size=56)
     assert cli(["train", "--data", str(data), "--out", str(run), "--preset", "tiny", "--policy", name,
                 "--set", "layout=cobot_magic", "--set", "proprio_dim=14", "--set", f"cameras={json.dumps(CAMS)}",
-                "--set", "points.n_points=256" if name == "incom" else "seed=0",
-                "--steps", "20", "--batch-size", "4", "--num-workers", "0", "--save-every", "20",
+                *(["--set", "points.n_points=256", "--set", "vision.image_size=56"] if name == "incom" else []),
+                "--steps", "20", "--batch-size", "2", "--num-workers", "0", "--save-every", "20",
                 "--warmup", "2", "--log-every", "10"]) == 0
     policy = Policy.load(resolve_policy_dir(run))
     ds = LeRobotDataset(data, history=policy.config.history, horizon=policy.config.horizon, cameras=CAMS)

@@ -215,10 +215,14 @@ def add_arguments(p) -> None:
     p.add_argument("--port", type=int, default=8000)
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", choices=("cuda", "cpu"))
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
+    p.add_argument("--threads", type=int, default=None,
+                   help="torch CPU threads (default: torch's); 1 is often fastest for small models on busy CPUs")
 
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    if args.threads:
+        torch.set_num_threads(args.threads)
     policy_dir = resolve_policy_dir(args.run)
     server = PolicyServer(Policy.load(policy_dir, map_location=args.device), seed=args.seed)
     log.info("loaded %s from %s; warm-up inference %.1f ms", server.metadata["policy"], policy_dir,
