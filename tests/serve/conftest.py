@@ -1,17 +1,14 @@
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from stub_policy import LinearTestPolicy  # noqa: E402
+from serve_helpers import CAMERAS, IMG, N_POINTS, S  # noqa: E402
+from serve_stub_policy import LinearTestPolicy  # noqa: E402
 
 from incom.config import PolicyConfig  # noqa: E402
 from incom.serve.server import PolicyServer, ServerThread  # noqa: E402
-
-CAMERAS = ("fetch_head", "fetch_hand")
-IMG, N_POINTS, S = 32, 64, 10
 
 
 @pytest.fixture
@@ -27,10 +24,3 @@ def server(policy):
     s.image_size, s.n_points = IMG, N_POINTS
     with ServerThread(s) as t:
         yield t
-
-
-def make_obs(seed: int = 0) -> dict:
-    rng = np.random.default_rng(seed)
-    return {"images": rng.integers(0, 256, (len(CAMERAS), 3, IMG, IMG), dtype=np.uint8),
-            "point_cloud": rng.uniform(-1, 1, (N_POINTS, 3)).astype(np.float32),
-            "proprio": rng.normal(size=S).astype(np.float32)}

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import CAMERAS, IMG, N_POINTS, make_obs
+from serve_helpers import CAMERAS, IMG, N_POINTS, make_obs
 
 from incom.client import PolicyClient, PolicyError
 from incom.history import ActionHistory
@@ -130,7 +130,7 @@ def test_resolve_policy_dir_accepts_policy_dirs_and_rejects_others(tmp_path, pol
 def test_cli_serves_and_stops_cleanly_on_sigterm(tmp_path, policy):
     policy.save(tmp_path / "policy")
     here = Path(__file__).parent
-    code = ("import sys; sys.path.insert(0, %r); import stub_policy; from incom.cli import main; "
+    code = ("import sys; sys.path.insert(0, %r); import serve_stub_policy; from incom.cli import main; "
             "sys.exit(main(['serve', '--run', %r, '--port', '0', '--device', 'cpu']))") % (str(here), str(tmp_path))
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
