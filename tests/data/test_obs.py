@@ -116,3 +116,29 @@ def test_root_pose_moves_the_base_frame(synth):
     assert not np.allclose(as_matrix["cam_to_base"], expected, atol=1e-3)
     with pytest.raises(ValueError, match="root_pose"):
         convert_obs(raw, root_pose=np.zeros(6))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_cam_to_base_matches_maniskill_fetch():
+    # A moved root (PickCube puts Fetch's root at (-1.05, 0, -0.92)) and a driven base: compare with
+    # base_link^-1 * cam2world from ManiSkill's own OpenGL pose, and check the floor lands at base z = 0.
+    gym = pytest.importorskip("gymnasium")
+    pytest.importorskip("mani_skill.envs")
+    env = gym.make("PickCube-v1", robot_uids="fetch", obs_mode="rgb+depth", control_mode="pd_joint_delta_pos",
+                   sensor_configs={"width": 32, "height": 32})
+    try:
+        env.reset(seed=0)
+        action = np.zeros(13)
+        action[11:] = (1.0, 0.5)
+        for _ in range(4):
+            raw, *_ = env.step(action)
+        agent = env.unwrapped.agent
+        out = convert_obs(raw, n_points=512, root_pose=agent.robot.pose.raw_pose)
+        base_to_world = agent.base_link.pose.to_transformation_matrix()[0].numpy()
+    finally:
+        env.close()
+    for v, cam in enumerate(("fetch_head", "fetch_hand")):
+        cam_to_world = raw["sensor_param"][cam]["cam2world_gl"][0].numpy() @ np.diag([1, -1, -1, 1])
+        np.testing.assert_allclose(out["cam_to_base"][v], np.linalg.inv(base_to_world) @ cam_to_world, atol=1e-4)
+    assert out["point_cloud"][out["point_mask"]][:, 2].min() > -0.01
