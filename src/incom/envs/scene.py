@@ -212,7 +212,8 @@ class HabLiteEnv(BaseEnv):
         obs, info = super().reset(seed=seed, options=options)
         # BaseEnv.__init__ resets once before the action space exists; nothing to settle then.
         if self.subtask == "place" and hasattr(self, "_orig_single_action_space"):
-            obs, info = self._settle_in_hand()
+            obs, settled = self._settle_in_hand()
+            info = {**settled, "reconfigure": info["reconfigure"]}  # RecordEpisode reads reset's keys
         return obs, info
 
     def _settle_in_hand(self):

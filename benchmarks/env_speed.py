@@ -1,0 +1,101 @@
+"""HAB-lite benchmarks: env steps/s with both cameras, expert success over N seeds, seconds per collected demo.
+
+    python benchmarks/env_speed.py speed   [--steps 200]          -> benchmarks/results/env_speed.md
+    python benchmarks/env_speed.py experts [--seeds 50]            -> benchmarks/results/experts.md
+    python benchmarks/env_speed.py collect [--episodes 3]          -> appended to env_speed.md
+Timings depend on machine load: the result files record os.cpu_count() and the load average.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def machine() -> str:
+    return f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}"
+
+
+def speed(args) -> str:
+    import incom.envs as E
+    from incom.envs.experts import Expert
+
+    t0 = time.perf_counter()
+    env = E.make("pick", render=not args.state_only)
+    env.reset(seed=0)
+    start = time.perf_counter() - t0
+    expert, n, t0 = Expert(env.unwrapped), 0, time.perf_counter()
+    for _ in tqdm(range(args.steps), desc="steps"):
+        _, _, term, trunc, _ = env.step(expert.act())
+        n += 1
+        if term or trunc:
+            env.reset(seed=n)
+            expert = Expert(env.unwrapped)
+    dt = time.perf_counter() - t0
+    env.close()
+    mode = "state only" if args.state_only else "head+hand RGB-D 128x128 + fused point cloud (1024)"
+    return (f"| {mode} | {n / dt:.1f} steps/s | {1000 * dt / n:.0f} ms/step | create+first reset {start:.1f} s "
+            f"| {machine()} |")
+
+
+def experts(args) -> str:
+    import incom.envs as E
+    from incom.envs.experts import rollout
+
+    rows = ["| task | success | mean steps (successes) | seeds |", "|---|---|---|---|"]
+    for task in args.tasks:
+        env = E.make_raw(task, render=False)
+        results = [rollout(env, seed=s) for s in tqdm(range(args.seeds), desc=task)]
+        env.close()
+        ok = [steps for success, steps in results if success]
+        failed = [s for s, (success, _) in enumerate(results) if not success]
+        rows.append(f"| {task} | {len(ok)}/{args.seeds} ({100 * len(ok) / args.seeds:.0f} %) | "
+                    f"{np.mean(ok) if ok else float('nan'):.0f} | 0..{args.seeds - 1} (failed: {failed}) |")
+        print(rows[-1], flush=True)
+    return "\n".join(rows)
+
+
+def collect(args) -> str:
+    from incom.envs.collect import collect_demos
+
+    rows = []
+    for task in args.tasks:
+        with tempfile.TemporaryDirectory() as out:
+            t0 = time.perf_counter()
+            stats = collect_demos(task, args.episodes, out, seed=0)
+            dt = time.perf_counter() - t0
+        rows.append(f"| collect {task} | {dt / max(stats['attempted'], 1):.1f} s per attempted demo "
+                    f"({stats['kept']}/{stats['attempted']} kept, incl. start-up) | {machine()} |")
+        print(rows[-1], flush=True)
+    return "\n".join(rows)
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("what", choices=["speed", "experts", "collect"])
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--seeds", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=3)
+    p.add_argument("--state-only", action="store_true")
+    p.add_argument("--tasks", nargs="+", default=["pick", "place", "open", "close"])
+    args = p.parse_args()
+    text = {"speed": speed, "experts": experts, "collect": collect}[args.what](args)
+    print(text)
+    name = "experts.md" if args.what == "experts" else "env_speed.md"
+    with open(RESULTS / name, "a") as f:
+        f.write(f"\n<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: python {' '.join(sys.argv)} -->\n"
+                f"{text}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,180 @@
+"""``incom collect``: scripted-expert demos on the HAB-lite suite, written by ManiSkill's own ``RecordEpisode``.
+
+Layout: one ``<GymId>_seed<S>.h5`` + ``.json`` per kept episode (trajectory ``traj_0``, MS-HAB/ManiSkill keys,
+gzip images, int16 depth), so an interrupted run never leaves a half-written file: each episode is written
+under a temporary name and renamed when complete. ``.collect_progress.json`` records every attempted seed
+(kept or not); a rerun with the same arguments skips those seeds, so nothing is duplicated or lost.
+Seeds are tried in order from ``--seed``; the kept demos are the first N successful seeds, whatever ``--workers``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from multiprocessing import get_context
+from pathlib import Path
+
+from tqdm import tqdm
+
+PROGRESS = ".collect_progress.json"
+
+
+def episode_name(gym_id: str, seed: int) -> str:
+    return f"{gym_id}_seed{seed:06d}"
+
+
+def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool) -> bool:
+    """Roll the expert out once on the raw ManiSkill env; write the episode if kept; return success."""
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    from incom.envs.experts import Expert
+
+    tmp = f".tmp_{episode_name(gym_id, seed)}"
+    rec = RecordEpisode(env, str(out), trajectory_name=tmp, save_video=False, save_on_reset=False,
+                        record_reward=True, source_type="motionplanning",
+                        source_desc="incom scripted expert (privileged state + pinocchio IK)")
+    try:
+        rec.reset(seed=seed)
+        expert = Expert(rec.unwrapped)
+        success = False
+        while True:
+            _, _, term, trunc, info = rec.step(expert.act())
+            success = bool(info["success"])
+            if success or bool(term) or bool(trunc):
+                break
+        keep = success or keep_all
+        rec.flush_trajectory(save=keep)
+    finally:
+        rec._h5_file.close()  # not rec.close(): that would close the shared env too
+    for ext in (".h5", ".json"):
+        src = out / f"{tmp}{ext}"
+        if keep:
+            os.replace(src, out / f"{episode_name(gym_id, seed)}{ext}")
+        else:
+            src.unlink(missing_ok=True)
+    return success
+
+
+def _load_progress(out: Path, gym_id: str) -> dict[int, bool]:
+    path = out / PROGRESS
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: corrupt progress file ({e}); delete it to restart the collection") from None
+    if data.get("env_id") not in (None, gym_id):
+        raise ValueError(f"{path}: folder holds a {data['env_id']} collection, not {gym_id}; use another --out")
+    return {int(k): bool(v) for k, v in data.get("attempted", {}).items()}
+
+
+def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool]) -> None:
+    tmp = out / f"{PROGRESS}.tmp"
+    tmp.write_text(json.dumps({"env_id": gym_id, "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
+    os.replace(tmp, out / PROGRESS)
+
+
+_WORKER = {}
+
+
+def _worker_init(task: str, out: str, keep_all: bool):
+    from incom.envs import GYM_IDS, make_raw
+
+    _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all)
+
+
+def _worker_run(seed: int) -> tuple[int, bool]:
+    w = _WORKER
+    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"])
+
+
+def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> bool:
+    """True while the first ``n`` kept seeds (in seed order from ``start``) are not yet all known."""
+    kept = 0
+    for s in range(start, start + len(attempted) + 1):
+        if s not in attempted:
+            return True
+        kept += attempted[s] or keep_all
+        if kept >= n:
+            return False
+    return True
+
+
+def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
+                  keep_all: bool = False, env=None, max_attempts: int | None = None) -> dict:
+    """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env (1 worker)."""
+    from incom.envs import GYM_IDS, make_raw, resolve_task
+
+    task = resolve_task(task)
+    if episodes < 1 or workers < 1:
+        raise ValueError(f"--episodes ({episodes}) and --workers ({workers}) must be >= 1")
+    gym_id, out = GYM_IDS[task], Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    for stale in out.glob(".tmp_*"):  # leftovers of an interrupted episode: that seed is simply redone
+        stale.unlink()
+    attempted = _load_progress(out, gym_id)
+    max_attempts = max_attempts or 5 * episodes + 10
+    kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)  # noqa: E731
+    bar = tqdm(total=episodes, initial=min(kept(), episodes), desc=f"collect {task}", unit="demo")
+    todo = (s for s in range(seed, seed + max_attempts) if s not in attempted)
+
+    def record(s: int, ok: bool):
+        attempted[s] = ok
+        _save_progress(out, gym_id, attempted)
+        bar.n = min(kept(), episodes)
+        bar.set_postfix(tried=len(attempted), ok=sum(attempted.values()))
+
+    if workers == 1:
+        env = env or make_raw(task)
+        for s in todo:
+            if not _needed(attempted, seed, episodes, keep_all):
+                break
+            record(s, run_episode(env, out, gym_id, s, keep_all))
+    else:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
+                                 initargs=(task, str(out), keep_all)) as pool:
+            running = set()
+            while True:
+                while len(running) < workers and _needed(attempted, seed, episodes, keep_all):
+                    s = next(todo, None)
+                    if s is None:
+                        break
+                    running.add(pool.submit(_worker_run, s))
+                if not running:
+                    break
+                done, running = wait(running, return_when=FIRST_COMPLETED)
+                for f in done:
+                    record(*f.result())
+    bar.close()
+    _trim(out, gym_id, attempted, seed, episodes, keep_all)
+    return {"kept": min(kept(), episodes), "attempted": len(attempted),
+            "successes": sum(attempted.values()), "out": str(out)}
+
+
+def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> None:
+    """Parallel workers may finish a few episodes past the N-th kept seed; drop those so the result is the
+    same as a single-worker run."""
+    kept = sorted(s for s in attempted if s >= start and (attempted[s] or keep_all))
+    for s in kept[n:]:
+        for ext in (".h5", ".json"):
+            (out / f"{episode_name(gym_id, s)}{ext}").unlink(missing_ok=True)
+        del attempted[s]
+    _save_progress(out, gym_id, attempted)
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--task", required=True, choices=["pick", "place", "open", "close"])
+    parser.add_argument("--episodes", type=int, required=True, help="number of demos to keep")
+    parser.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
+    parser.add_argument("--seed", type=int, default=0, help="first episode seed; seeds are tried in order")
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes (one simulator each)")
+    parser.add_argument("--keep-all", action="store_true", help="also keep failed episodes")
+
+
+def main(args) -> int:
+    stats = collect_demos(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
+                          keep_all=args.keep_all)
+    print(f"kept {stats['kept']} demos ({stats['successes']} successes in {stats['attempted']} attempts) "
+          f"in {stats['out']}")
+    return 0 if stats["kept"] >= args.episodes else 1

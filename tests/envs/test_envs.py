@@ -1,0 +1,160 @@
+import json
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+import incom.envs as E
+from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs
+from incom.envs.collect import PROGRESS, collect_demos
+from incom.envs.experts import rollout
+from incom.envs.wrapper import IncomEnv
+
+TASKS = ["pick", "place", "open", "close"]
+OBS_SHAPES = {"point_cloud": ((1024, 3), np.float32), "point_rgb": ((1024, 3), np.float32),
+              "point_mask": ((1024,), np.bool_), "images": ((2, 3, 128, 128), np.uint8),
+              "depth": ((2, 128, 128), np.float32), "intrinsics": ((2, 3, 3), np.float32),
+              "cam_to_base": ((2, 4, 4), np.float32), "proprio": ((37,), np.float32)}
+
+
+def test_unknown_task_lists_known():
+    with pytest.raises(ValueError, match="pick"):
+        E.make("stack")
+    assert E.resolve_task("HabLiteOpen-v0") == "open"
+
+
+def test_missing_vulkan_message(monkeypatch):
+    import sapien.render
+
+    from incom.envs.render import require_vulkan
+
+    def no_device():
+        raise RuntimeError("failed to find a rendering device")
+
+    monkeypatch.setattr(sapien.render, "get_device_summary", no_device)
+    with pytest.raises(RuntimeError, match="no Vulkan device: install Mesa >= 25 lavapipe.*scripts/setup.sh"):
+        require_vulkan.__wrapped__()
+
+
+def test_mshab_spec_errors():
+    with pytest.raises(ValueError, match="unknown MS-HAB subtask 'fly'"):
+        E.make("mshab:tidy_house/fly")
+    with pytest.raises(ValueError, match="unknown MS-HAB task"):
+        E.make("mshab:kitchen/pick")
+    try:
+        import mshab  # noqa: F401
+    except ImportError:
+        with pytest.raises(RuntimeError, match="pip install"):
+            E.make("mshab:tidy_house/pick")
+
+
+@pytest.mark.sim
+def test_mshab_uses_the_same_wrapper(lite_env, monkeypatch):
+    """The mshab: path goes through IncomEnv; an HAB-lite env stands in for MS-HAB's (same obs dict keys)."""
+    import incom.envs.mshab as M
+
+    raw = lite_env("pick", render=False).env
+    monkeypatch.setattr(M, "make_mshab", lambda spec, render=True, **kw: (raw, 200))
+    env = E.make("mshab:tidy_house/pick", render=False)
+    assert isinstance(env, IncomEnv) and env.env is raw
+    obs, _ = env.reset(seed=0)
+    assert obs["proprio"].shape == (37,)
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task", TASKS)
+def test_create_and_step(lite_env, task):
+    env = lite_env(task)
+    assert env.cameras == ("fetch_head", "fetch_hand") and env.max_episode_steps == 200
+    obs, info = env.reset(seed=1)
+    assert env.proprio_dim == 37 and info["success"] is False
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        obs, reward, term, trunc, info = env.step(rng.uniform(-1, 1, 13))
+    assert isinstance(info["success"], bool) and isinstance(term, bool) and isinstance(reward, float)
+    assert set(obs) == set(OBS_SHAPES)
+    for k, (shape, dtype) in OBS_SHAPES.items():
+        assert obs[k].shape == shape and obs[k].dtype == dtype, k
+    assert obs["point_mask"].sum() > 500
+    assert obs["depth"][0].max() > 0.3  # the head camera sees the scene, not its own arm at 0 depth
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.zeros(12))
+
+
+@pytest.mark.sim
+def test_deterministic_per_seed(lite_env):
+    env = lite_env("pick")
+    actions = np.random.default_rng(3).uniform(-1, 1, (4, 13))
+
+    def run():
+        obs, _ = env.reset(seed=7)
+        out = [obs]
+        for a in actions:
+            out.append(env.step(a)[0])
+        return out
+
+    first, second = run(), run()
+    other, _ = env.reset(seed=8)
+    for a, b in zip(first, second):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.array_equal(first[0]["images"], other["images"])  # another seed, another scene
+
+
+@pytest.mark.sim
+def test_no_privileged_observations(lite_env):
+    env = lite_env("place")
+    obs, _ = env.reset(seed=2)
+    raw = env.env.unwrapped.get_obs()
+    q = raw["agent"]["qpos"][0].numpy()
+    tcp = raw["extra"]["tcp_pose_wrt_base"][0].numpy()
+    # proprio is exactly qpos, qvel and forward kinematics; object/goal pose and grasp flag are left out
+    np.testing.assert_allclose(obs["proprio"][:15], q, atol=1e-6)
+    np.testing.assert_allclose(obs["proprio"][30:], tcp, atol=1e-6)
+    assert {"obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped"} <= set(raw["extra"]) & PRIVILEGED_EXTRA_KEYS
+    # the goal is shown only as a visible marker: red pixels in the head view
+    red = (obs["images"][0, 0] > 150) & (obs["images"][0, 1] < 60) & (obs["images"][0, 2] < 60)
+    assert red.sum() > 3
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task", TASKS)
+def test_expert_succeeds(lite_env, task):
+    success, steps = rollout(lite_env(task, render=False).env, seed=0)
+    assert success and steps < 200
+
+
+@pytest.mark.sim
+def test_collect_h5_roundtrip_and_resume(lite_env, tmp_path):
+    env = lite_env("place")
+    stats = collect_demos("place", 1, tmp_path, seed=0, env=env.env)
+    assert stats["kept"] == 1
+    h5_path = tmp_path / "HabLitePlace-v0_seed000000.h5"
+    meta = json.loads(h5_path.with_suffix(".json").read_text())
+    assert meta["env_info"]["env_id"] == "HabLitePlace-v0" and meta["episodes"][0]["success"] is True
+    with h5py.File(h5_path) as f:
+        g = f["traj_0"]
+        T = g["actions"].shape[0]
+        assert g["actions"].shape == (T, 13) and g["actions"].dtype == np.float32
+        assert g["obs/agent/qpos"].shape == (T + 1, 15) and g["success"][-1] and g["success"].shape == (T,)
+        for cam in ("fetch_head", "fetch_hand"):
+            assert g[f"obs/sensor_data/{cam}/rgb"].shape == (T + 1, 128, 128, 3)
+            assert g[f"obs/sensor_data/{cam}/depth"].dtype == np.int16
+            assert g[f"obs/sensor_param/{cam}/extrinsic_cv"].shape == (T + 1, 3, 4)
+        assert g["terminated"].shape == g["truncated"].shape == (T,)
+        step0 = {k: _read(g["obs"][k], 0) for k in g["obs"]}
+    # the stored first frame converts to exactly what the env wrapper returned for that seed
+    live, _ = env.reset(seed=0)
+    stored = convert_obs(step0, n_points=1024, generator=torch.Generator().manual_seed(0))
+    for k in ("images", "depth", "cam_to_base", "proprio", "point_cloud"):
+        np.testing.assert_allclose(stored[k], live[k], atol=1e-5, err_msg=k)
+    # resuming a finished collection attempts nothing new and keeps the file
+    (tmp_path / ".tmp_HabLitePlace-v0_seed000001.h5").write_bytes(b"partial")
+    again = collect_demos("place", 1, tmp_path, seed=0, env=env.env)
+    assert again["attempted"] == 1 and sorted(p.name for p in tmp_path.glob("*.h5")) == [h5_path.name]
+    assert json.loads((tmp_path / PROGRESS).read_text())["attempted"] == {"0": True}
+
+
+def _read(node, t):
+    return {k: _read(node[k], t) for k in node} if isinstance(node, h5py.Group) else node[t]
