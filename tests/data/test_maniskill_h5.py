@@ -236,3 +236,18 @@ def test_bad_paths_and_sidecar_name_the_file(make_h5, tmp_path):
     path.with_suffix(".json").write_text('{"episodes": [{"episode_id": 0}, {"episode_id": 7}]}')
     with pytest.raises(ValueError, match=r"side.h5: sidecar lists episodes missing from the h5 file: \['traj_7'\]"):
         ManiSkillH5Dataset([path])
+
+
+def test_open_file_cap_closes_old_handles(make_h5, tmp_path, monkeypatch):
+    from incom.data import maniskill_h5
+
+    for k in range(4):
+        make_h5(f"ep{k}.h5", lengths=(3,), seed=k)
+    ds = ManiSkillH5Dataset([tmp_path], n_points=16)
+    first = [ds[i]["proprio"] for i in range(len(ds))]
+    monkeypatch.setattr(maniskill_h5, "MAX_OPEN_FILES", 2)
+    capped = ManiSkillH5Dataset([tmp_path], n_points=16)
+    for _ in range(2):
+        for i in range(len(capped)):
+            torch.testing.assert_close(capped[i]["proprio"], first[i])
+            assert len(capped._handles) <= 2

@@ -33,6 +33,7 @@ from incom.data.stats import RunningStats, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
 
 ROOT_STATE = "env_states/articulations/fetch"  # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
+MAX_OPEN_FILES = 128  # per process; least recently opened is closed first
 # h5py raises these for truncated/corrupt files and missing members.
 _H5_ERRORS = (OSError, RuntimeError, KeyError, TypeError)
 
@@ -275,12 +276,18 @@ class ManiSkillH5Dataset(Dataset):
     def _file(self, file_idx: int) -> h5py.File:
         self._process_state()
         if file_idx not in self._handles:
+            if len(self._handles) >= MAX_OPEN_FILES:  # one file per episode (incom collect) can exceed fd limits
+                self._close(next(iter(self._handles)))
             path = self.files[file_idx]
             try:  # HDF5's own chunk cache is off: _BlockCache caches decoded rows across all episodes
                 self._handles[file_idx] = h5py.File(path, "r", rdcc_nbytes=0)
             except _H5_ERRORS as e:
                 raise ValueError(f"{path}: cannot open as HDF5, corrupt or truncated file ({e})") from e
         return self._handles[file_idx]
+
+    def _close(self, file_idx: int) -> None:
+        self._members = {k: v for k, v in self._members.items() if k[0] != file_idx}
+        self._handles.pop(file_idx).close()
 
     def _episode_members(self, ep: _Episode) -> dict[str, tuple[h5py.Dataset, int]]:
         """The episode's datasets read per sample -> (dataset, rows per compressed chunk), looked up once."""
