@@ -139,6 +139,7 @@ def test_stats_stream_and_round_trip(demo_h5, synth, tmp_path):
 def test_folders_success_only_and_make_dataset(make_h5, tmp_path):
     make_h5("a.h5", lengths=(3, 4), successes=(False, True))
     make_h5("b.h5", lengths=(6,), sidecar=False)
+    (tmp_path / ".tmp_c.h5").write_bytes(b"half written")  # incom collect's in-progress name: skipped
     assert len(ManiSkillH5Dataset([tmp_path])) == 3 + 4 + 6
     assert len(ManiSkillH5Dataset([tmp_path], success_only=True)) == 4 + 6  # b.h5: last h5 'success' value
     ds = make_dataset(tmp_path, PolicyConfig(history=2, horizon=3))

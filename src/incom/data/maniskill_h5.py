@@ -46,13 +46,13 @@ class _Episode:
 
 
 def find_h5_files(paths: Sequence[str | Path]) -> list[Path]:
-    """Expand files and folders (searched recursively) into a sorted list of ``.h5`` files."""
+    """Expand files and folders (searched recursively, hidden names skipped) into a sorted list of ``.h5`` files."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     files: list[Path] = []
     for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(p.rglob("*.h5"))
+        if p.is_dir():  # hidden names are skipped: incom collect writes ".tmp_*" files until they are complete
+            found = sorted(f for f in p.rglob("*.h5") if not any(s.startswith(".") for s in f.relative_to(p).parts))
             if not found:
                 raise ValueError(f"{p}: folder contains no .h5 files")
             files += found
