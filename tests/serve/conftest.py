@@ -4,11 +4,11 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
-from serve_helpers import CAMERAS, IMG, N_POINTS, S  # noqa: E402
-from serve_stub_policy import LinearTestPolicy  # noqa: E402
+from serve_helpers import CAMERAS, IMG, N_POINTS, S
+from serve_stub_policy import LinearTestPolicy
 
-from incom.config import PolicyConfig  # noqa: E402
-from incom.serve.server import PolicyServer, ServerThread  # noqa: E402
+from incom.config import PolicyConfig
+from incom.serve.server import PolicyServer, ServerThread
 
 
 @pytest.fixture

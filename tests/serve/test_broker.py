@@ -77,7 +77,7 @@ def test_executed_actions_reach_the_next_request_exactly_once():
 
 
 def test_underestimated_latency_stalls_then_adapts():
-    broker, srv, executed, _ = run(latency=0.55, latency_guess=0.05, steps=30)
+    broker, _, executed, _ = run(latency=0.55, latency_guess=0.05, steps=30)
     assert broker.stalls >= 1
     assert broker.latency_s == pytest.approx(0.55)  # ema=1 adopts the measured round trip
     assert broker.lead_steps == 6 + 1

@@ -130,8 +130,8 @@ def test_resolve_policy_dir_accepts_policy_dirs_and_rejects_others(tmp_path, pol
 def test_cli_serves_and_stops_cleanly_on_sigterm(tmp_path, policy):
     policy.save(tmp_path / "policy")
     here = Path(__file__).parent
-    code = ("import sys; sys.path.insert(0, %r); import serve_stub_policy; from incom.cli import main; "
-            "sys.exit(main(['serve', '--run', %r, '--port', '0', '--device', 'cpu']))") % (str(here), str(tmp_path))
+    code = (f"import sys; sys.path.insert(0, {str(here)!r}); import serve_stub_policy; from incom.cli import main; "
+            f"sys.exit(main(['serve', '--run', {str(tmp_path)!r}, '--port', '0', '--device', 'cpu']))")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))
     try:

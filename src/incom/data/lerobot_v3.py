@@ -22,8 +22,8 @@ import io
 import json
 import math
 from collections import OrderedDict
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import av
 import numpy as np
@@ -295,7 +295,7 @@ def decode_video(path: Path, timestamps: np.ndarray, *, tolerance: float, gray16
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             tb = stream.time_base
-            container.seek(max(int(math.floor((timestamps[0] - tolerance) / tb)), 0), stream=stream,
+            container.seek(max(math.floor((timestamps[0] - tolerance) / tb), 0), stream=stream,
                            backward=True, any_frame=False)
             for frame in container.decode(stream):
                 ts = float(frame.pts * tb)
@@ -416,7 +416,9 @@ def _video_keys(cameras, depth) -> dict[str, bool]:
 
 
 def _data_rows(eps, group, index0, fps, cameras, depth) -> dict[str, pa.Array]:
-    cat = lambda f: np.concatenate([f(eps[e]) for e in group])  # noqa: E731
+    def cat(f):
+        return np.concatenate([f(eps[e]) for e in group])
+
     n = sum(len(eps[e]["action"]) for e in group)
     rows = {
         ACTION: _list_array(cat(lambda ep: ep["action"])),
@@ -429,10 +431,10 @@ def _data_rows(eps, group, index0, fps, cameras, depth) -> dict[str, pa.Array]:
     }
     if depth is not None:
         for c in cameras:
-            rows[f"{K_PREFIX}{c}"] = _list_array(cat(lambda ep: ep["intrinsics"][c]))
-            rows[f"{POSE_PREFIX}{c}"] = _list_array(cat(lambda ep: ep["cam_to_base"][c]))
+            rows[f"{K_PREFIX}{c}"] = _list_array(cat(lambda ep, c=c: ep["intrinsics"][c]))
+            rows[f"{POSE_PREFIX}{c}"] = _list_array(cat(lambda ep, c=c: ep["cam_to_base"][c]))
             if depth == "array":
-                rows[f"{DEPTH_PREFIX}{c}"] = _list_array(cat(lambda ep: ep["depth_mm"][c]))
+                rows[f"{DEPTH_PREFIX}{c}"] = _list_array(cat(lambda ep, c=c: ep["depth_mm"][c]))
     return rows
 
 

@@ -196,7 +196,7 @@ class ServerThread:
         self.port = port
         self._bound.set()
 
-    def __enter__(self) -> "ServerThread":
+    def __enter__(self) -> ServerThread:
         self._thread.start()
         self._bound.wait(30)
         if self._error is not None or self.port is None:
