@@ -2,7 +2,8 @@
 
 Two inputs: "surface" = points on a synthetic room's surfaces (floor, wall, table, boxes; what depth cameras
 give), "volume" = ``incom.testing.random_batch``'s uniform-in-a-box points (a worst case: every coarse cell full).
-Usage: .venv/bin/python benchmarks/sparse_conv_speed.py [--threads 2] [--batch 8 64] [--repeats 5]
+Usage: .venv/bin/python benchmarks/sparse_conv_speed.py [--threads 2] [--batch 1 8 64] [--repeats 5]
+       [--channels 32 64 128] [--out-dim 256] [--kinds surface volume]
 """
 
 from __future__ import annotations
@@ -91,6 +92,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--channels", type=int, nargs=3, default=[32, 64, 128])
     ap.add_argument("--out-dim", type=int, default=256)
+    ap.add_argument("--kinds", nargs="+", choices=("surface", "volume"), default=["surface", "volume"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
@@ -98,7 +100,7 @@ def main() -> None:
     print(f"threads={args.threads} N={args.points} channels={tuple(args.channels)} out_dim={args.out_dim} "
           f"params={sum(p.numel() for p in enc.parameters()):,} loadavg={os.getloadavg()[0]:.1f} "
           f"(ms = median wall; cpu = process CPU time, all threads)")
-    jobs = [(kind, B) for kind in ("surface", "volume") for B in args.batch]
+    jobs = [(kind, B) for kind in args.kinds for B in args.batch]
     for kind, B in tqdm(jobs, desc="benchmark"):
         pc, rgb, mask = inputs(kind, B, args.points)
 

@@ -179,6 +179,57 @@ def _init_weight(weight: torch.Tensor, bias: torch.Tensor | None, fan_in: int) -
         nn.init.uniform_(bias, -bound, bound)
 
 
+def _segments(counts: list[int], centre: int) -> list[tuple[int, int, int]]:
+    """(kernel tap, start, end) of each non-empty pair slice; ``counts`` skips the centre tap."""
+    taps = [k for k in range(len(counts) + 1) if k != centre]
+    ends = list(itertools.accumulate(counts))
+    return [(k, e - c, e) for k, c, e in zip(taps, counts, ends) if c]
+
+
+class _SubmanifoldConvFn(torch.autograd.Function):
+    """Gather -> per-tap matmul -> scatter-add, with a hand-written backward that re-gathers instead of saving
+    the (pairs, C) gathered features, so a conv costs O(L * C) saved memory and a handful of autograd nodes.
+    """
+
+    @staticmethod
+    def forward(ctx, feats, weight, in_idx, out_idx, segments, centre):
+        out = feats @ weight[centre]
+        if segments:
+            gathered = feats.index_select(0, in_idx)
+            y = feats.new_empty(in_idx.numel(), weight.shape[2])
+            for k, a, b in segments:
+                torch.mm(gathered[a:b], weight[k], out=y[a:b])
+            out.index_add_(0, out_idx, y)
+        ctx.save_for_backward(feats, weight, in_idx, out_idx)
+        ctx.segments, ctx.centre = segments, centre
+        return out
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):
+        feats, weight, in_idx, out_idx = ctx.saved_tensors
+        segments, centre = ctx.segments, ctx.centre
+        need_feats, need_weight = ctx.needs_input_grad[:2]
+        grad_out = grad_out.contiguous()
+        grad_feats = grad_out @ weight[centre].t() if need_feats else None
+        grad_weight = None
+        if need_weight:
+            grad_weight = torch.zeros_like(weight)
+            torch.mm(feats.t(), grad_out, out=grad_weight[centre])
+        if segments:
+            gathered = feats.index_select(0, in_idx) if need_weight else None
+            grad_y = grad_out.index_select(0, out_idx)
+            grad_g = grad_y.new_empty(in_idx.numel(), weight.shape[1]) if need_feats else None
+            for k, a, b in segments:
+                if need_weight:
+                    torch.mm(gathered[a:b].t(), grad_y[a:b], out=grad_weight[k])
+                if need_feats:
+                    torch.mm(grad_y[a:b], weight[k].t(), out=grad_g[a:b])
+            if need_feats:
+                grad_feats.index_add_(0, in_idx, grad_g)
+        return grad_feats, grad_weight, None, None, None, None
+
+
 class SubmanifoldConv3d(nn.Module):
     """k³ convolution evaluated only at the input's occupied sites; empty neighbours contribute zero.
 
@@ -203,14 +254,9 @@ class SubmanifoldConv3d(nn.Module):
         if x.feats.shape[1] != self.in_ch:
             raise ValueError(f"SubmanifoldConv3d expects {self.in_ch} channels, got {x.feats.shape[1]}")
         centre = self.kernel_size ** 3 // 2
-        out = x.feats @ self.weight[centre]
         in_idx, out_idx, counts = kernel_map(x, self.kernel_size)
-        if in_idx.numel():
-            # One gather, one matmul per offset on contiguous slices, one scatter-add.
-            gathered = x.feats.index_select(0, in_idx).split(counts)
-            others = [k for k in range(self.kernel_size ** 3) if k != centre]
-            y = torch.cat([g @ self.weight[k] for g, k in zip(gathered, others)])
-            out = out.index_add(0, out_idx, y)
+        out = _SubmanifoldConvFn.apply(x.feats.contiguous(), self.weight, in_idx, out_idx,
+                                       _segments(counts, centre), centre)
         if self.bias is not None:
             out = out + self.bias
         return x.with_feats(out)
