@@ -105,11 +105,10 @@ class SparsePointEncoder(nn.Module):
     def forward(self, point_cloud: torch.Tensor, point_rgb: torch.Tensor | None,
                 point_mask: torch.Tensor | None) -> list[TokenSet]:
         mask = self._check(point_cloud, point_rgb, point_mask)
-        pts = point_cloud
-        scaled = pts / self.voxel_size
+        scaled = point_cloud / self.voxel_size
         offset = scaled - torch.floor(scaled) - 0.5  # padding rows are computed but voxelize drops them
-        base = point_rgb.to(pts.dtype) if self.use_rgb else torch.ones_like(pts[..., :1])
-        x = voxelize(pts, torch.cat((base, offset), dim=-1), mask, self.voxel_size)
+        base = point_rgb.to(point_cloud.dtype) if self.use_rgb else torch.ones_like(point_cloud[..., :1])
+        x = voxelize(point_cloud, torch.cat((base, offset), dim=-1), mask, self.voxel_size)
         levels = []
         for stage in (self.stem, self.down1, self.down2):
             for layer in stage:

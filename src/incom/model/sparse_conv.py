@@ -2,8 +2,9 @@
 
 MinkowskiEngine does not build here and spconv's CPU path is broken, so this is a small gather-matmul-scatter
 implementation. Voxels are addressed by an int64 key ``batch | x | y | z`` (16 bits per axis, offset so negative
-coordinates work); neighbours are found with ``torch.searchsorted`` on the sorted keys, and the resulting kernel map
-is cached on the :class:`SparseTensor` so every submanifold conv at one level reuses it.
+coordinates work). Neighbours are looked up in a dense int32 table over the batch's bounding box when it is small
+(the usual case; ~2x faster than a binary search), else with ``torch.searchsorted`` on the sorted keys; the kernel
+map is cached on the :class:`SparseTensor` so every submanifold conv at one level reuses it.
 """
 
 from __future__ import annotations
