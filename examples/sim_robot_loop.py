@@ -45,7 +45,7 @@ class SimRobot:
 
 
 @contextlib.contextmanager
-def server_for(args):
+def server_for(args, proprio_dim: int):
     """Yield (host, port): the given server, or one started here from --run."""
     if args.port is not None:
         yield args.host, args.port
@@ -57,7 +57,7 @@ def server_for(args):
         policy = Policy.load(resolve_policy_dir(args.run), map_location=args.device)
     else:
         print("no --run: serving an UNTRAINED incom tiny policy (checks the plumbing only)", file=sys.stderr)
-        policy = make_policy("incom", "tiny").to(args.device).eval()
+        policy = make_policy("incom", "tiny", proprio_dim=proprio_dim).to(args.device).eval()
     server = PolicyServer(policy)
     print(f"warm-up inference {server.warmup(1):.0f} ms", file=sys.stderr)
     with ServerThread(server) as t:
@@ -73,10 +73,11 @@ def main() -> int:
     p.add_argument("--task", default="pick")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--points", type=int, default=1024, help="points per observation (the tiny preset's 1024)")
     p.add_argument("--control-hz", type=float, default=20.0, help="Fetch's default control rate in ManiSkill")
     args = p.parse_args()
-    with server_for(args) as (host, port), PolicyClient(host, port) as client:
-        robot = SimRobot(args.task, args.seed, client.metadata["n_points"])
+    robot = SimRobot(args.task, args.seed, args.points)
+    with server_for(args, robot.obs["proprio"].shape[0]) as (host, port), PolicyClient(host, port) as client:
         client.reset()
         broker = ActionChunkBroker(lambda obs, ex: client.infer(obs, executed_actions=ex)["actions"],
                                    client.metadata["action_dim"], control_hz=args.control_hz)

@@ -3,6 +3,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 import urllib.request
 from pathlib import Path
 
@@ -148,3 +149,24 @@ def test_cli_serves_and_stops_cleanly_on_sigterm(tmp_path, policy):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+def test_event_loop_answers_while_a_slow_inference_runs(server, policy):
+    fast_infer, started = server.server.infer, threading.Event()
+
+    def slow_infer(batch):
+        started.set()
+        time.sleep(1.5)
+        return fast_infer(batch)
+
+    server.server.infer = slow_infer
+    with PolicyClient("127.0.0.1", server.port) as slow:
+        t = threading.Thread(target=slow.infer, args=(make_obs(),))
+        t.start()
+        assert started.wait(10)
+        t0 = time.perf_counter()
+        assert urllib.request.urlopen(f"http://127.0.0.1:{server.port}/healthz", timeout=5).status == 200
+        with PolicyClient("127.0.0.1", server.port) as other:  # a new connection gets its metadata at once
+            assert other.metadata["action_dim"] == 13
+        assert time.perf_counter() - t0 < 1.0
+        t.join(10)

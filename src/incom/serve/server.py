@@ -29,6 +29,7 @@ from incom.serve.wire import packb, unpackb
 
 log = logging.getLogger("incom.serve")
 DEFAULT_IMAGE_SIZE, DEFAULT_POINTS = 128, 1024
+MAX_FRAME = 256 * 2**20  # an observation is ~0.25 MiB at the tiny preset; larger frames are refused (close 1009)
 
 
 def resolve_policy_dir(run: str | Path) -> Path:
@@ -165,7 +166,7 @@ class PolicyServer:
 
     async def serve_forever(self, host: str, port: int, stop: asyncio.Future, ready=None) -> None:
         """Serve until ``stop`` resolves; ``ready(port)`` is called once the socket is bound."""
-        async with serve(self._handler, host, port, process_request=self._healthz, max_size=None,
+        async with serve(self._handler, host, port, process_request=self._healthz, max_size=MAX_FRAME,
                          compression=None) as server:
             bound = server.sockets[0].getsockname()[1]
             log.info("serving %s on ws://%s:%d", self.metadata["policy"], host, bound)
