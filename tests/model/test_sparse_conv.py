@@ -16,7 +16,7 @@ def random_sparse(B=3, C=5, extent=6, density=0.15, seed=0, dtype=torch.float64)
     for b in range(B):
         occ = torch.rand(2 * extent, 2 * extent, 2 * extent, generator=g) < density
         xyz = occ.nonzero() - extent
-        xyz = torch.cat((xyz, torch.tensor([[-3 * extent + b, 2 * extent + 1, -2 * extent - 1]])))
+        xyz = torch.cat((xyz, torch.tensor([[-extent - 3 - b, extent + 3, -extent - 3]])))  # >= 3 from the rest
         coords.append(torch.cat((torch.full((len(xyz), 1), b), xyz), dim=1))
     coords = torch.cat(coords)
     coords = coords[torch.randperm(len(coords), generator=g)]  # convs must not rely on input order
