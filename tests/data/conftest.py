@@ -44,7 +44,7 @@ def root_state(root, T: int) -> np.ndarray:
 
 def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, cams=CAMS, sidecar: bool = True,
                   successes=None, compression: str | None = None, seed: int = 0, root=None,
-                  record_root: bool = True) -> Path:
+                  record_root: bool = True, env_id: str = "Synthetic-v0") -> Path:
     """Write episodes of the given action counts in RecordEpisode layout (+ json sidecar); returns the path.
 
     Cameras sit 1.0 / 1.1 m above the base looking along its heading; ``root`` = (x, y, z, yaw) moves the robot's
@@ -88,7 +88,7 @@ def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, ca
             episodes.append({"episode_id": k, "episode_seed": k, "control_mode": "pd_joint_delta_pos",
                              "elapsed_steps": T, "success": ok, "reset_kwargs": {}})
     if sidecar:
-        path.with_suffix(".json").write_text(json.dumps({"env_info": {"env_id": "Synthetic-v0"},
+        path.with_suffix(".json").write_text(json.dumps({"env_info": {"env_id": env_id},
                                                          "episodes": episodes}))
     return path
 

@@ -54,6 +54,9 @@ def test_moved_robot_root_from_env_states_or_default(make_h5):
     assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16, default_root_pose=[*root[:3], *q])[2]["cam_to_base"])
     with pytest.raises(AssertionError):  # assuming the root at the origin would misplace the cameras
         assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16)[2]["cam_to_base"])
+    mshab = make_h5("mshab.h5", lengths=(4,), root=(-1.0, 0.0, 0.02, 0.0), record_root=False,
+                    env_id="PickSubtaskTrain-v0")  # MS-HAB data: ReplicaCAD root, no env_states
+    assert_cameras_on_base(ManiSkillH5Dataset([mshab], n_points=16)[2]["cam_to_base"])
 
 
 def test_window_padding_at_episode_edges(demo_h5, synth):

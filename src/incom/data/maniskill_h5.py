@@ -33,6 +33,8 @@ from incom.data.stats import RunningStats, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
 
 ROOT_STATE = "env_states/articulations/fetch"  # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
+# ManiSkill's ReplicaCAD scene builder (used by MS-HAB) sets Fetch's articulation root here; MS-HAB data omit env_states.
+REPLICACAD_FETCH_ROOT = (-1.0, 0.0, 0.02, 1.0, 0.0, 0.0, 0.0)
 MAX_OPEN_FILES = 128  # per process; least recently opened is closed first
 # h5py raises these for truncated/corrupt files and missing members.
 _H5_ERRORS = (OSError, RuntimeError, KeyError, TypeError)
@@ -63,14 +65,15 @@ def find_h5_files(paths: Sequence[str | Path]) -> list[Path]:
     return files
 
 
-def _read_sidecar(path: Path) -> dict[str, dict] | None:
-    """``traj_<k>`` -> its JSON episode entry, or None when the sidecar is absent."""
+def _read_sidecar(path: Path) -> tuple[dict[str, dict] | None, str]:
+    """(``traj_<k>`` -> its JSON episode entry, env id); (None, "") when the sidecar is absent."""
     side = path.with_suffix(".json")
     if not side.exists():
-        return None
+        return None, ""
     try:
-        episodes = json.loads(side.read_text())["episodes"]
-        return {f"traj_{ep['episode_id']}": ep for ep in episodes}
+        data = json.loads(side.read_text())
+        env_id = str((data.get("env_info") or {}).get("env_id", ""))
+        return {f"traj_{ep['episode_id']}": ep for ep in data["episodes"]}, env_id
     except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise ValueError(f"{side}: not a ManiSkill trajectory sidecar ({type(e).__name__}: {e})") from e
 
@@ -137,7 +140,7 @@ class ManiSkillH5Dataset(Dataset):
     (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index comes from
     group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe workers).
     The robot root pose (for cam_to_base) comes from the recorded env_states, else ``default_root_pose`` ((7,)
-    p+wxyz; e.g. ManiSkill's ReplicaCAD puts Fetch's root at (-1, 0, 0.02)), else identity.
+    p+wxyz), else REPLICACAD_FETCH_ROOT for MS-HAB env ids (``*Subtask*``, ``SequentialTask``), else identity.
     ``success_only`` keeps episodes whose sidecar ``success`` (else last h5 ``success`` value) is true.
     Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
     gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
@@ -155,7 +158,9 @@ class ManiSkillH5Dataset(Dataset):
         self.history, self.horizon, self.n_points = history, horizon, n_points
         self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
         self.min_episode_length, self.success_only = max(1, min_episode_length), success_only
+        self.default_root_pose = None if default_root_pose is None else np.asarray(default_root_pose, np.float64)
         self.episodes: list[_Episode] = []
+        self._file_roots: list[np.ndarray | None] = []  # root pose per file when env_states lack it
         self._layout: dict | None = None  # per-step shapes every episode must share
         for i, path in enumerate(self.files):
             self._scan_file(i, path)
@@ -164,13 +169,15 @@ class ManiSkillH5Dataset(Dataset):
                              + (" (success_only=True kept none)" if success_only else ""))
         self.index = EpisodeIndex([ep.length for ep in self.episodes])
         self.cache_mb = cache_mb
-        self.default_root_pose = None if default_root_pose is None else np.asarray(default_root_pose, np.float64)
         self._pid: int | None = None
         self._process_state()
 
     # ------------------------------------------------------------------ index
     def _scan_file(self, file_idx: int, path: Path) -> None:
-        sidecar = _read_sidecar(path)
+        sidecar, env_id = _read_sidecar(path)
+        mshab = "Subtask" in env_id or env_id.startswith("SequentialTask")
+        self._file_roots.append(self.default_root_pose if self.default_root_pose is not None
+                                else np.asarray(REPLICACAD_FETCH_ROOT) if mshab else None)
         try:
             h5 = h5py.File(path, "r")
         except _H5_ERRORS as e:
@@ -336,7 +343,7 @@ class ManiSkillH5Dataset(Dataset):
             raw = self._read_obs(ep, t)
             members = self._episode_members(ep)
             chunk = np.asarray(members["actions"][0][lo:hi], dtype=np.float32)
-            root = members["root_state"][0][t, :7] if "root_state" in members else self.default_root_pose
+            root = members["root_state"][0][t, :7] if "root_state" in members else self._file_roots[ep.file]
         except _H5_ERRORS as ex:
             raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
         try:
