@@ -55,13 +55,22 @@ def inputs(kind: str, B: int, N: int) -> tuple[torch.Tensor, torch.Tensor, torch
     return pc, torch.rand(B, N, 3, generator=torch.Generator().manual_seed(1)), torch.ones(B, N, dtype=torch.bool)
 
 
-def time_ms(fn, repeats: int) -> tuple[float, float]:
+def run(enc: SparsePointEncoder, pc, rgb, mask, backward: bool) -> None:
+    if backward:
+        enc.zero_grad(set_to_none=True)
+        sum(t.feats.sum() for t in enc(pc, rgb, mask)).backward()
+    else:
+        with torch.no_grad():
+            enc(pc, rgb, mask)
+
+
+def time_ms(repeats: int, *run_args) -> tuple[float, float]:
     """Median wall and process-CPU ms; on a shared, loaded machine CPU time (1 thread) is the steadier figure."""
-    fn()  # warm-up (allocator, first-call paths)
+    run(*run_args)  # warm-up (allocator, first-call paths)
     wall, cpu = [], []
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
-        fn()
+        run(*run_args)
         wall.append(time.perf_counter() - t)
         cpu.append(time.process_time() - c)
     return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
@@ -69,16 +78,15 @@ def time_ms(fn, repeats: int) -> tuple[float, float]:
 
 def level_stats(enc: SparsePointEncoder, pc, rgb, mask) -> str:
     """Sites per sample and neighbours per site at each level (what the cost scales with)."""
+    inputs_of_last_block = []
+    hooks = [stage[-1].register_forward_hook(lambda m, a, o: inputs_of_last_block.append(a[0]))
+             for stage in (enc.stem, enc.down1, enc.down2)]
     with torch.no_grad():
         enc(pc, rgb, mask)
+    for h in hooks:
+        h.remove()
     stats = []
-    for i, stage in enumerate((enc.stem, enc.down1, enc.down2)):
-        sites = {}
-        hook = stage[-1].register_forward_hook(lambda m, a, o: sites.setdefault("x", a[0]))
-        with torch.no_grad():
-            enc(pc, rgb, mask)
-        hook.remove()
-        x = sites["x"]
+    for i, x in enumerate(inputs_of_last_block):
         in_idx = kernel_map(x, 3)[0]
         stats.append(f"L{i}: {len(x.coords) / x.batch_size:.0f} sites/sample, {in_idx.numel() / len(x.coords):.1f} nbrs/site")
     return "; ".join(stats)
@@ -103,16 +111,8 @@ def main() -> None:
     jobs = [(kind, B) for kind in args.kinds for B in args.batch]
     for kind, B in tqdm(jobs, desc="benchmark"):
         pc, rgb, mask = inputs(kind, B, args.points)
-
-        def fwd():
-            with torch.no_grad():
-                enc(pc, rgb, mask)
-
-        def fwd_bwd():
-            enc.zero_grad(set_to_none=True)
-            sum(t.feats.sum() for t in enc(pc, rgb, mask)).backward()
-
-        (f, fc), (fb, fbc) = time_ms(fwd, args.repeats), time_ms(fwd_bwd, args.repeats)
+        f, fc = time_ms(args.repeats, enc, pc, rgb, mask, False)
+        fb, fbc = time_ms(args.repeats, enc, pc, rgb, mask, True)
         tqdm.write(f"{kind:7s} B={B:3d}: forward {f:7.1f} ms (cpu {fc:7.1f})  forward+backward {fb:7.1f} ms "
                    f"(cpu {fbc:7.1f})  [{level_stats(enc, pc, rgb, mask)}]")
 

@@ -55,8 +55,13 @@ def test_max_tokens_keeps_a_spread_distinct_subset():
             kept = {tuple(p) for p in c.pos[b, :n].tolist()}
             assert len(kept) == n and kept <= {tuple(p) for p in f.pos[b, :n_full].tolist()}
     # the subset spans the cloud, not one corner: its bounding box covers most of the full one
-    span = lambda t: t.pos[0][t.mask[0]].amax(0) - t.pos[0][t.mask[0]].amin(0)  # noqa: E731
     assert bool((span(capped[0]) > 0.7 * span(full[0])).all())
+
+
+def span(t: TokenSet) -> torch.Tensor:
+    """Bounding-box size of sample 0's real tokens."""
+    pos = t.pos[0][t.mask[0]]
+    return pos.amax(0) - pos.amin(0)
 
 
 def test_masked_points_are_ignored():

@@ -5,8 +5,15 @@ import torch
 import torch.nn.functional as F
 
 from incom.model import sparse_conv
-from incom.model.sparse_conv import (SparseConv3d, SparseTensor, SubmanifoldConv3d, decode_keys, encode_keys,
-                                     kernel_map, voxelize)
+from incom.model.sparse_conv import (
+    SparseConv3d,
+    SparseTensor,
+    SubmanifoldConv3d,
+    decode_keys,
+    encode_keys,
+    kernel_map,
+    voxelize,
+)
 
 
 def random_sparse(B=3, C=5, extent=6, density=0.15, seed=0, dtype=torch.float64) -> SparseTensor:
