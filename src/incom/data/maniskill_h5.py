@@ -223,10 +223,10 @@ class ManiSkillH5Dataset(Dataset):
         for cam in self.cameras:
             for name, tail in ((f"sensor_data/{cam}/rgb", (3,)), (f"sensor_data/{cam}/depth", (1,)),
                                (f"sensor_param/{cam}/intrinsic_cv", None), (f"sensor_param/{cam}/extrinsic_cv", None)):
-                if name not in obs:
+                d = obs.get(name)
+                if not isinstance(d, h5py.Dataset):
                     present = sorted(obs["sensor_data"].keys()) if "sensor_data" in obs else []
-                    raise ValueError(f"{where}: missing obs/{name} (cameras present: {present})")
-                d = _dataset(obs, name, f"{where} obs")
+                    raise ValueError(f"{where}: missing obs/{name} (cameras present: {present})")  # noqa: TRY004
                 if tail is not None and (d.ndim != 4 or d.shape[-1:] != tail):
                     raise ValueError(f"{where}: obs/{name} has shape {d.shape}, expected (T+1, H, W, {tail[0]})")
                 steps[name] = d.shape[0]
