@@ -128,7 +128,7 @@ def _default_make_env():
 def _init_worker(policy_dir: str, task: str, n_points: int, make_env, device: str, threads: int) -> None:
     from incom.policies.base import Policy
     torch.set_num_threads(threads)
-    _W["env"] = make_env(task, seed=0, n_points=n_points)  # first: a plugin env factory may register policies
+    _W["env"] = make_env(task, n_points=n_points)  # first: a plugin env factory may register policies
     _W["policy"] = Policy.load(policy_dir, map_location=device)
 
 
@@ -139,9 +139,12 @@ def _worker_episode(seed: int, episode: int, opts: dict) -> dict:
 def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int):
     """Yield episode records, in one process (reusing one env) or ``workers`` spawned processes."""
     if workers <= 1:
-        env = make_env(task, seed=0, n_points=n_points)
-        for seed, i in jobs:
-            yield run_episode(policy, env, seed, i, **opts)
+        env = make_env(task, n_points=n_points)  # one env for all episodes: creating one costs seconds
+        try:
+            for seed, i in jobs:
+                yield run_episode(policy, env, seed, i, **opts)
+        finally:
+            getattr(env, "close", lambda: None)()
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed

@@ -252,6 +252,8 @@ def main(args: argparse.Namespace) -> int:
     if state is not None:
         run.load(state, ckpt)
     run.policy, run.optimizer = acc.prepare(policy, optimizer)
+    if ema is not None:
+        ema.to(acc.device)  # averaging on the training device avoids a device-to-host copy every step
     if acc.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         _write_train_config(args, out)
@@ -259,11 +261,22 @@ def main(args: argparse.Namespace) -> int:
                                     acc.num_processes)
     # A private generator keeps DataLoader's worker-seed draw off the global RNG that resume restores.
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers,
+                        pin_memory=acc.device.type == "cuda",
                         generator=torch.Generator().manual_seed(args.seed * 1_000_003 + start))
     if state is not None:
-        set_rng_state(state["rng"][acc.process_index])
+        _restore_rng(state["rng"], acc, args.seed + start)
     _loop(run, loader, start, out)
     return 0
+
+
+def _restore_rng(states: list[dict], acc, fallback_seed: int) -> None:
+    if len(states) == acc.num_processes:
+        set_rng_state(states[acc.process_index])
+        return
+    from accelerate.utils import set_seed
+    acc.print(f"incom train: checkpoint came from {len(states)} processes, now {acc.num_processes}; "
+              f"RNG re-seeded ({fallback_seed}), so the run is no longer bit-exact")
+    set_seed(fallback_seed, device_specific=True)
 
 
 def _loop(run: _Run, loader: DataLoader, start: int, out: Path) -> None:

@@ -102,12 +102,12 @@ def test_cli_writes_json_and_markdown(forward_policy, tmp_path):
 @pytest.mark.sim
 def test_real_env_one_short_episode(monkeypatch):
     if train_fakes.REAL_ENV_MAKE is None:
-        pytest.skip("incom.envs.make is not available yet")
+        pytest.skip("incom.envs.make is not available")
     train_fakes.install(monkeypatch)
-    task = "pick"
-    env = train_fakes.REAL_ENV_MAKE(task, seed=0, n_points=256)
+    env = train_fakes.REAL_ENV_MAKE("pick", n_points=256)
     obs, _ = env.reset(seed=0)
     policy = train_fakes.MLPPolicy(train_fakes.MLPConfig(proprio_dim=int(np.asarray(obs["proprio"]).shape[-1])))
-    res = evaluate(policy.eval(), task, seeds=(0,), episodes=1, max_steps=10, n_points=256,
-                   make_env=lambda *a, **k: env)
-    assert res["episodes"][0]["steps"] <= 10 and res["seeds"]["0"] in (0.0, 1.0)
+    res = evaluate(policy.eval(), "pick", seeds=(0,), episodes=1, max_steps=10, n_points=256,
+                   make_env=lambda task, **kw: env)
+    ep = res["episodes"][0]
+    assert ep["steps"] == len(ep["actions"]) <= 10 and res["seeds"]["0"] in (0.0, 1.0)
