@@ -3,6 +3,7 @@
     python benchmarks/env_speed.py speed   [--steps 200]          -> benchmarks/results/env_speed.md
     python benchmarks/env_speed.py experts [--seeds 50]            -> benchmarks/results/experts.md
     python benchmarks/env_speed.py collect [--episodes 3]          -> appended to env_speed.md
+    python benchmarks/env_speed.py views                           -> docs/<task>_head.png
 Timings depend on machine load: the result files record os.cpu_count() and the load average.
 """
 
@@ -33,18 +34,19 @@ def speed(args) -> str:
     env = E.make("pick", render=not args.state_only)
     env.reset(seed=0)
     start = time.perf_counter() - t0
-    expert, n, t0 = Expert(env.unwrapped), 0, time.perf_counter()
+    expert, n, t0, c0 = Expert(env.unwrapped), 0, time.perf_counter(), time.process_time()
     for _ in tqdm(range(args.steps), desc="steps"):
         _, _, term, trunc, _ = env.step(expert.act())
         n += 1
         if term or trunc:
             env.reset(seed=n)
             expert = Expert(env.unwrapped)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     env.close()
     mode = "state only" if args.state_only else "head+hand RGB-D 128x128 + fused point cloud (1024)"
-    return (f"| {mode} | {n / dt:.1f} steps/s | {1000 * dt / n:.0f} ms/step | create+first reset {start:.1f} s "
-            f"| {machine()} |")
+    # CPU time (all threads) per step is less sensitive than wall time to other jobs sharing the cores
+    return (f"| {mode} | {n / dt:.1f} steps/s | {1000 * dt / n:.0f} ms/step wall, {1000 * cpu / n:.0f} ms/step CPU "
+            f"| create+first reset {start:.1f} s | {machine()} |")
 
 
 def experts(args) -> str:
@@ -79,17 +81,46 @@ def collect(args) -> str:
     return "\n".join(rows)
 
 
+def views(args) -> str:
+    """Head (and hand) camera at the start and once the expert's base has arrived, one PNG per task."""
+    from PIL import Image
+
+    import incom.envs as E
+    from incom.envs.experts import Expert
+
+    docs = Path(__file__).parent.parent / "docs"
+    docs.mkdir(exist_ok=True)
+    lines = []
+    for task in args.tasks:
+        env = E.make(task)
+        obs, _ = env.reset(seed=0)
+        frames, expert = [obs["images"][0]], Expert(env.unwrapped)
+        for _ in tqdm(range(200), desc=task):
+            obs, _, term, trunc, _ = env.step(expert.act())
+            if expert.stage >= 2 or term or trunc:
+                break
+        frames += [obs["images"][0], obs["images"][1]]
+        tile = np.concatenate([f.transpose(1, 2, 0) for f in frames], axis=1)
+        path = docs / f"{task}_head.png"
+        Image.fromarray(tile).resize((tile.shape[1] * 2, tile.shape[0] * 2), Image.NEAREST).save(path)
+        env.close()
+        lines.append(f"{task}: {path} (head at reset | head at the pre-manipulation pose | hand there)")
+    return "\n".join(lines)
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["speed", "experts", "collect"])
+    p.add_argument("what", choices=["speed", "experts", "collect", "views"])
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--state-only", action="store_true")
     p.add_argument("--tasks", nargs="+", default=["pick", "place", "open", "close"])
     args = p.parse_args()
-    text = {"speed": speed, "experts": experts, "collect": collect}[args.what](args)
+    text = {"speed": speed, "experts": experts, "collect": collect, "views": views}[args.what](args)
     print(text)
+    if args.what == "views":
+        return 0
     name = "experts.md" if args.what == "experts" else "env_speed.md"
     with open(RESULTS / name, "a") as f:
         f.write(f"\n<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: python {' '.join(sys.argv)} -->\n"

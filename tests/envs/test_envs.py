@@ -67,11 +67,12 @@ def test_mshab_uses_the_same_wrapper(lite_env, monkeypatch):
 def test_create_and_step(lite_env, task):
     env = lite_env(task)
     assert env.cameras == ("fetch_head", "fetch_hand") and env.max_episode_steps == 200
+    assert env.proprio_dim == 37
     obs, info = env.reset(seed=1)
-    assert env.proprio_dim == 37 and info["success"] is False
+    assert info["success"] is False
     rng = np.random.default_rng(0)
     for _ in range(2):
-        obs, reward, term, trunc, info = env.step(rng.uniform(-1, 1, 13))
+        obs, reward, term, _trunc, info = env.step(rng.uniform(-1, 1, 13))
     assert isinstance(info["success"], bool) and isinstance(term, bool) and isinstance(reward, float)
     assert set(obs) == set(OBS_SHAPES)
     for k, (shape, dtype) in OBS_SHAPES.items():

@@ -115,7 +115,7 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
         stale.unlink()
     attempted = _load_progress(out, gym_id)
     max_attempts = max_attempts or 5 * episodes + 10
-    kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)  # noqa: E731
+    kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)
     bar = tqdm(total=episodes, initial=min(kept(), episodes), desc=f"collect {task}", unit="demo")
     todo = (s for s in range(seed, seed + max_attempts) if s not in attempted)
 

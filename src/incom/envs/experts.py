@@ -197,9 +197,9 @@ class Expert:
 
     def _pick(self):
         env = self.env
-        obj = lambda: env.obj.pose.p[0].cpu().numpy()  # noqa: E731
-        grasp_z = lambda: obj()[2] + max(0.0, env.obj_half[2] - 0.02)  # noqa: E731
-        above = lambda: self._top_pose(obj()[:2], TABLE_Z + 0.2)  # noqa: E731
+        obj = lambda: env.obj.pose.p[0].cpu().numpy()
+        grasp_z = lambda: obj()[2] + max(0.0, env.obj_half[2] - 0.02)
+        above = lambda: self._top_pose(obj()[:2], TABLE_Z + 0.2)
         return [
             self._drive(lambda: obj()[:2], 0.62),
             self._plan(lambda: [self.ik(above(), REST_ARM)], wait_base=False),
@@ -211,10 +211,10 @@ class Expert:
 
     def _place(self):
         env = self.env
-        goal = lambda: env.goal_xyz  # noqa: E731
+        goal = lambda: env.goal_xyz
         hz = env.obj_half[2]
-        down = lambda: self._top_pose(goal()[:2], TABLE_Z + 2 * hz + 0.01 - min(hz, 0.02))  # noqa: E731
-        above = lambda: self._top_pose(goal()[:2], TABLE_Z + 0.22)  # noqa: E731
+        down = lambda: self._top_pose(goal()[:2], TABLE_Z + 2 * hz + 0.01 - min(hz, 0.02))
+        above = lambda: self._top_pose(goal()[:2], TABLE_Z + 0.22)
         return [
             self._drive(lambda: goal()[:2], 0.62),
             self._plan(lambda: [self.ik(above(), REST_ARM)], wait_base=False),

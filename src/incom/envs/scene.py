@@ -11,7 +11,6 @@ from __future__ import annotations
 import numpy as np
 import sapien
 import torch
-
 from mani_skill.agents.robots import Fetch
 from mani_skill.agents.robots.fetch.fetch import FETCH_WHEELS_COLLISION_BIT
 from mani_skill.envs.sapien_env import BaseEnv
@@ -54,7 +53,7 @@ def yaw_quat(yaw: float) -> list[float]:
 class HabLiteEnv(BaseEnv):
     """Shared scene; subclasses set ``subtask`` and place the robot/objects in ``_initialize_episode``."""
 
-    SUPPORTED_ROBOTS = ["fetch"]
+    SUPPORTED_ROBOTS = ("fetch",)
     agent: Fetch
     subtask = "pick"
 
@@ -262,10 +261,10 @@ class HabLiteEnv(BaseEnv):
         tcp = base_inv * self.agent.tcp.pose.sp
         obj = base_inv * (self.handle_pose() if self.subtask in ("open", "close") else self.obj.pose.sp)
         goal = base_inv * sapien.Pose(self.goal_xyz)
-        t = lambda a: torch.tensor(np.asarray(a, dtype=np.float32)[None], device=self.device)  # noqa: E731
+        t = lambda a: torch.tensor(np.asarray(a, dtype=np.float32)[None], device=self.device)
         # MS-HAB's key names; obj/goal/is_grasped are privileged and dropped by incom.data.obs.convert_obs.
-        return dict(tcp_pose_wrt_base=t(np.r_[tcp.p, tcp.q]), obj_pose_wrt_base=t(np.r_[obj.p, obj.q]),
-                    goal_pos_wrt_base=t(goal.p), is_grasped=info["is_grasped"].reshape(1, 1).float())
+        return {"tcp_pose_wrt_base": t(np.r_[tcp.p, tcp.q]), "obj_pose_wrt_base": t(np.r_[obj.p, obj.q]),
+                    "goal_pos_wrt_base": t(goal.p), "is_grasped": info["is_grasped"].reshape(1, 1).float()}
 
     def evaluate(self):
         grasped = self.agent.is_grasping(self.obj, max_angle=30)
@@ -285,8 +284,8 @@ class HabLiteEnv(BaseEnv):
             ok = frac >= 0.9
         else:
             ok = frac <= 0.01
-        return dict(success=torch.tensor([ok]), is_grasped=grasped, drawer_fraction=torch.tensor([frac]),
-                    ee_rest=torch.tensor([ee_rest]), is_robot_static=torch.tensor([static]))
+        return {"success": torch.tensor([ok]), "is_grasped": grasped, "drawer_fraction": torch.tensor([frac]),
+                    "ee_rest": torch.tensor([ee_rest]), "is_robot_static": torch.tensor([static])}
 
     def rest_tcp_wrt_base(self) -> np.ndarray:
         """The tcp position (base frame) at the rest posture, from forward kinematics (cached per process)."""

@@ -29,18 +29,30 @@ class IncomEnv:
         self.render = render
         self.max_episode_steps = max_episode_steps
         self.generator = torch.Generator()
-        self.proprio_dim: int | None = None
+        self._proprio_dim: int | None = None
 
     @property
     def unwrapped(self):
         return self.env.unwrapped
 
+    @property
+    def proprio_dim(self) -> int:
+        """S of ``proprio`` (qpos + qvel + non-privileged extra), known before the first reset."""
+        if self._proprio_dim is None:
+            self._proprio_dim = self._proprio(self.unwrapped.get_obs()).shape[0]
+        return self._proprio_dim
+
+    @staticmethod
+    def _proprio(raw: dict) -> np.ndarray:
+        """Same concatenation as ``convert_obs``'s proprio, without touching the cameras."""
+        agent = raw["agent"]
+        parts = [_to_numpy(agent["qpos"]).reshape(-1), _to_numpy(agent["qvel"]).reshape(-1)]
+        parts += [a for _, a in flatten_extra(raw.get("extra", {}))]
+        return np.concatenate(parts).astype(np.float32)
+
     def convert(self, raw: dict) -> dict[str, np.ndarray]:
         if not self.render:
-            agent = raw["agent"]
-            parts = [_to_numpy(agent["qpos"]).reshape(-1), _to_numpy(agent["qvel"]).reshape(-1)]
-            parts += [a for _, a in flatten_extra(raw.get("extra", {}))]
-            return {"proprio": np.concatenate(parts).astype(np.float32)}
+            return {"proprio": self._proprio(raw)}
         return convert_obs(raw, n_points=self.n_points, generator=self.generator, cameras=self.cameras)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -48,7 +60,7 @@ class IncomEnv:
         episode_seed = int(np.asarray(self.unwrapped._episode_seed).reshape(-1)[0])
         self.generator.manual_seed(episode_seed)
         obs = self.convert(raw)
-        self.proprio_dim = obs["proprio"].shape[0]
+        self._proprio_dim = obs["proprio"].shape[0]
         return obs, self._info(info)
 
     def step(self, action):
