@@ -28,18 +28,25 @@ def fuse_views(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_base: torch
     """
     if depth.dim() != 3:
         raise ValueError(f"depth must be (V, H, W), got {tuple(depth.shape)}")
-    pts = backproject(depth, intrinsics, cam_to_base).reshape(-1, 3)
+    V, H, W = depth.shape
     valid = ((depth > 0) & (depth < max_depth)).reshape(-1)
     idx = torch.nonzero(valid).flatten()
     if idx.numel() > n_points:
         idx = idx[torch.randperm(idx.numel(), generator=generator)[:n_points]]
-    out_pts = torch.zeros(n_points, 3, dtype=pts.dtype)
-    out_rgb = torch.zeros(n_points, 3, dtype=pts.dtype)
+    # Back-project only the chosen pixels: same points as projecting the whole image, a fraction of the cost.
+    view, pix = idx // (H * W), idx % (H * W)
+    u, v = (pix % W).to(depth.dtype) + 0.5, (pix // W).to(depth.dtype) + 0.5
+    K, T = intrinsics[view], cam_to_base[view]
+    z = depth.reshape(-1)[idx]
+    cam = torch.stack(((u - K[:, 0, 2]) / K[:, 0, 0] * z, (v - K[:, 1, 2]) / K[:, 1, 1] * z, z), dim=-1)
+    pts = (T[:, :3, :3] @ cam.unsqueeze(-1)).squeeze(-1) + T[:, :3, 3]
+    out_pts = torch.zeros(n_points, 3, dtype=depth.dtype)
+    out_rgb = torch.zeros(n_points, 3, dtype=depth.dtype)
     mask = torch.zeros(n_points, dtype=torch.bool)
     k = idx.numel()
-    out_pts[:k] = pts[idx]
+    out_pts[:k] = pts
     mask[:k] = True
     if rgb is not None:
-        colours = rgb.permute(0, 2, 3, 1).reshape(-1, 3).to(pts.dtype) / 255.0
+        colours = rgb.permute(0, 2, 3, 1).reshape(-1, 3).to(depth.dtype) / 255.0
         out_rgb[:k] = colours[idx]
     return {"point_cloud": out_pts, "point_rgb": out_rgb, "point_mask": mask}

@@ -18,6 +18,7 @@ from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
+from incom.model.points import SparsePointEncoder
 from incom.model.posenc import PositionEncoder
 from incom.model.qformer import QFormerFusion
 from incom.model.tokens import TokenSet
@@ -70,11 +71,11 @@ class InComConfig(PolicyConfig):
 
 PRESETS = {
     # CPU/test size: tiny random-init ViT (fully fine-tuned: random weights have nothing to preserve), 128-d model.
-    "tiny": dict(dim=128, decoder_heads=4, proprio_dim=30,
+    "tiny": dict(dim=128, decoder_heads=4, proprio_dim=37,
                  vision=VisionConfig(finetune="full"),
                  points=PointsConfig(channels=(16, 32, 64), max_tokens=128, voxel_size=0.06)),
     # Paper App. "Policy Implementation Details": DINOv2-base + rsLoRA, 256-d, 4 blocks x 8 heads, H = Tp = 8.
-    "paper": dict(dim=256, proprio_dim=30, vision=PAPER_VISION,
+    "paper": dict(dim=256, proprio_dim=37, vision=PAPER_VISION,
                   points=PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)),
 }
 
@@ -97,8 +98,6 @@ class InComPolicy(Policy):
     def __init__(self, config: InComConfig):
         super().__init__(config)
         c, D = config, config.dim
-        from incom.model.points import SparsePointEncoder  # TODO(top-level once points.py lands)
-
         self.vision = VisionEncoder(c.vision)
         self.points = SparsePointEncoder(out_dim=D, channels=c.points.channels, voxel_size=c.points.voxel_size,
                                          use_rgb=c.points.use_rgb, max_tokens=c.points.max_tokens)

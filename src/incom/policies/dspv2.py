@@ -1,0 +1,20 @@
+"""DSPv2 baseline: point cloud + DINOv2 fused by a Q-Former, single (deep) scale, dense one-shot action head.
+
+Built from InCoM's own parts (the paper swaps exactly these in its Table 3 ablations), so encoders match.
+"""
+
+from __future__ import annotations
+
+from incom.policies.base import register_policy
+from incom.policies.incom import InComPolicy
+
+DSPV2 = dict(fusion="qformer", scale_weights="single_scale", decoder="dense")
+
+
+@register_policy("dspv2")
+class DSPv2Policy(InComPolicy):
+    @classmethod
+    def preset_config(cls, preset: str):
+        from incom.config import replace
+
+        return replace(super().preset_config(preset), **DSPV2)
