@@ -1,0 +1,60 @@
+"""``incom quickstart``: collect demos on the embedded default task, train the tiny preset, evaluate, plot.
+
+Every stage is the public CLI command a user would type (printed before it runs), so the quick start is also a
+worked example. Re-running resumes: collection and training pick up where they stopped.
+Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16) because a few
+thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import time
+from pathlib import Path
+
+from incom.cli import main as cli
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
+    p.add_argument("--demos", type=int, default=20)
+    p.add_argument("--steps", type=int, default=2000, help="training steps")
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (one seed)")
+    p.add_argument("--out", default="runs/quickstart")
+    p.add_argument("--workers", type=int, default=1, help="simulator processes for collection")
+
+
+def stage(name: str, argv: list[str], timings: dict) -> None:
+    print(f"\n=== {name}: incom {shlex.join(argv)}", flush=True)
+    t0 = time.time()
+    code = cli(argv)
+    timings[name] = round(time.time() - t0, 1)
+    if code:
+        raise SystemExit(f"quickstart: stage {name!r} failed (exit {code})")
+
+
+def main(args) -> int:
+    out = Path(args.out)
+    demos, run, result = out / "demos", out / "run", out / "eval" / f"{args.task}.json"
+    timings: dict[str, float] = {}
+    stage("collect", ["collect", "--task", args.task, "--episodes", str(args.demos), "--out", str(demos),
+                      "--workers", str(args.workers)], timings)
+    train = ["train", "--data", str(demos), "--preset", "tiny", "--out", str(run), "--steps", str(args.steps),
+             "--batch-size", str(args.batch_size), "--lr", "3e-4", "--warmup", "100",
+             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0"]
+    if (run / "checkpoints").exists():
+        train.append("--resume")
+    stage("train", train, timings)
+    stage("eval", ["eval", "--run", str(run), "--task", args.task, "--episodes", str(args.episodes),
+                   "--seeds", "0", "--out", str(result)], timings)
+    plot = out / "scale_weights.png"
+    stage("plot", ["plot", "scale-weights", "--eval", str(result), "--out", str(plot)], timings)
+    rate = json.loads(result.read_text())["mean"]
+    print(f"\nquickstart done in {sum(timings.values()):.0f} s ({timings})\n"
+          f"  demos:        {demos}\n  run:          {run}  (TensorBoard: tensorboard --logdir {run / 'tb'})\n"
+          f"  evaluation:   {result}  success {rate:.0%} over {args.episodes} episodes\n"
+          f"  scale weights plot: {plot}")
+    return 0
