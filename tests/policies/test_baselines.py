@@ -23,6 +23,15 @@ def _stats(policy: Policy) -> dict:
     return {"action_low": [-2.0] * A, "action_high": [4.0] * A, "proprio_mean": [0.5] * S, "proprio_std": [2.0] * S}
 
 
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models run no faster on 2 threads, and a shared, loaded CI box makes OpenMP waits costly."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 @pytest.fixture(scope="module", params=NAMES)
 def policy(request) -> Policy:
     torch.manual_seed(0)
@@ -248,10 +257,11 @@ def test_dp_loss_falls_on_a_fixed_batch():
     opt = torch.optim.Adam(p.parameters(), lr=1e-3)
     losses = []
     for _ in range(50):
+        torch.manual_seed(1)  # same noise and timesteps each step: a fixed regression problem to overfit
         loss, _ = p(batch)
         opt.zero_grad()
         loss.backward()
         opt.step()
         losses.append(loss.item())
     first, last = sum(losses[:10]) / 10, sum(losses[-10:]) / 10
-    assert last < 0.6 * first, (first, last)
+    assert last < 0.5 * first, (first, last)
