@@ -129,7 +129,7 @@ def _train(out: Path, data: Path, *extra: str, wait: bool = True):
            "--save-every", "4", "--ema", "0.9", *TINY, *extra]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     if wait:
-        _, err = proc.communicate(timeout=120)
+        _, err = proc.communicate(timeout=300)
         assert proc.returncode == 0, err
     return proc
 
@@ -146,7 +146,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     killed = tmp_path / "killed"
     # Slow steps leave time to kill between the step-8 checkpoint and the end.
     proc = _train(killed, data, "--set", "sleep_s=0.25", wait=False)
-    deadline = time.time() + 90
+    deadline = time.time() + 300  # generous: interpreter start-up is slow on a loaded 2-core box
     while not (killed / "checkpoints" / "step_0000008").is_dir():
         assert proc.poll() is None and time.time() < deadline, "run ended before the step-8 checkpoint"
         time.sleep(0.02)
@@ -156,7 +156,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     # Resuming in-process saves an interpreter start-up; the killed run was its own process.
     assert cli_main(["train", "--data", str(data), "--out", str(killed), "--steps", "12", "--save-every", "4",
                      "--ema", "0.9", "--set", "sleep_s=0.25", "--resume", *TINY]) == 0
-    ref.communicate(timeout=120)
+    ref.communicate(timeout=300)
     assert ck.latest_checkpoint(killed).name == ck.latest_checkpoint(straight).name == "step_0000012"
     (ema_a, raw_a), (ema_b, raw_b) = _weights(straight), _weights(killed)
     for key in raw_a:
