@@ -130,3 +130,38 @@ class VisionEncoder(nn.Module):
         K = intrinsics * scale  # pixel grid of the patch map, same optical axis
         pts = backproject(patch_depth, K, cam_to_base)  # (B, V, g, g, 3)
         return pts.reshape(B, V * g * g, 3)
+
+    @torch.no_grad()
+    def patch_attention(self, images: torch.Tensor, query_patches) -> torch.Tensor:
+        """Head-averaged attention from query patches to all patches at each S/M/D level -> (levels, V, Q, P).
+
+        ``images`` (V, 3, H, W) uint8 are one observation's views; ``query_patches`` are Q row-major patch indices.
+        A level's map is the attention of the layer producing that hidden state; its CLS column is dropped and
+        each row renormalised, so every map is a distribution over the P patches. Runs once with eager attention
+        (sdpa returns no weights) in eval mode, then restores the previous implementation and mode.
+        """
+        if images.dim() != 4:
+            raise ValueError(f"patch_attention: images must be (V, 3, H, W), got shape {tuple(images.shape)}")
+        if min(self.cfg.levels) < 1:
+            raise ValueError(f"patch_attention: level 0 is the embeddings, no attention layer ({self.cfg.levels})")
+        P = self.grid ** 2
+        q = torch.as_tensor(query_patches, dtype=torch.long, device=images.device)
+        if q.dim() != 1 or q.numel() == 0 or q.min() < 0 or q.max() >= P:
+            raise ValueError(f"patch_attention: query_patches must be indices in [0, {P}), got {q.tolist()}")
+        model = self.backbone.get_base_model() if hasattr(self.backbone, "get_base_model") else self.backbone
+        previous, was_training = model.config._attn_implementation, self.training
+        model.set_attn_implementation("eager")
+        self.eval()
+        try:
+            _, _, attentions = self(images.unsqueeze(0), output_attentions=True)
+        finally:
+            model.set_attn_implementation(previous)
+            self.train(was_training)
+        maps = []
+        for idx in self.cfg.levels:
+            att = attentions[idx - 1].float().mean(1)  # (V, 1+P, 1+P), heads averaged
+            if att.shape[-1] != P + 1:
+                raise ValueError(f"patch_attention: layer {idx} attends over {att.shape[-1]} tokens, expected 1+{P}")
+            att = att[:, 1:, 1:][:, q]
+            maps.append(att / att.sum(-1, keepdim=True))
+        return torch.stack(maps)
