@@ -137,7 +137,7 @@ def table(rows: list[dict]) -> str:
     ref = next((r["chunk_ms"] for r in rows if r.get("policy") == "dp" and "chunk_ms" in r), None)
     lines = ["| policy | chunk ms | encode ms | decode step ms | re-encode chunk ms | peak MB | vs DP |",
              "|---|---|---|---|---|---|---|"]
-    fmt = lambda v: f"{v:.1f}" if isinstance(v, float) else "-"  # noqa: E731
+    fmt = lambda v: f"{v:.1f}" if isinstance(v, float) else "-"
     for r in rows:
         if "error" in r:
             lines.append(f"| {r['policy']} | error: {r['error']} |||||")

@@ -71,4 +71,4 @@ def replace(cfg, **overrides):
     return dataclasses.replace(cfg, **flat)
 
 
-__all__ = ["PolicyConfig", "to_dict", "from_dict", "replace", "field"]
+__all__ = ["PolicyConfig", "field", "from_dict", "replace", "to_dict"]

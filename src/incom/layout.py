@@ -43,7 +43,7 @@ class ActionLayout:
         return asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "ActionLayout":
+    def from_dict(cls, d: dict) -> ActionLayout:
         d = dict(d)
         for k in ("base", "names", "low", "high"):
             if d.get(k) is not None:

@@ -25,7 +25,7 @@ class Normalizer(nn.Module):
         self.register_buffer("proprio_std", torch.ones(proprio_dim))
         self.register_buffer("fitted", torch.tensor(False))
 
-    def fit(self, stats: dict, layout: ActionLayout | None = None) -> "Normalizer":
+    def fit(self, stats: dict, layout: ActionLayout | None = None) -> Normalizer:
         for key in STAT_KEYS:
             if key not in stats:
                 raise ValueError(f"normalisation stats are missing {key!r}")

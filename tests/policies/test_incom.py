@@ -109,7 +109,7 @@ def test_dense_decoder_is_deterministic_and_flow_is_not():
     b.pop("actions")
     dense = micro(decoder="dense").eval()
     assert isinstance(dense.head, DenseHead)
-    g = lambda s: torch.Generator().manual_seed(s)  # noqa: E731
+    g = lambda s: torch.Generator().manual_seed(s)
     assert torch.equal(dense.predict_action_chunk(b, g(0)), dense.predict_action_chunk(b, g(1)))
     flow = micro().eval()
     assert not torch.equal(flow.predict_action_chunk(b, g(0)), flow.predict_action_chunk(b, g(1)))

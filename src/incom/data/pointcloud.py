@@ -28,7 +28,7 @@ def fuse_views(depth: torch.Tensor, intrinsics: torch.Tensor, cam_to_base: torch
     """
     if depth.dim() != 3:
         raise ValueError(f"depth must be (V, H, W), got {tuple(depth.shape)}")
-    V, H, W = depth.shape
+    H, W = depth.shape[1:]
     valid = ((depth > 0) & (depth < max_depth)).reshape(-1)
     idx = torch.nonzero(valid).flatten()
     if idx.numel() > n_points:

@@ -34,7 +34,7 @@ class BranchBlock(nn.Module):
 
     def __init__(self, dim: int, heads: int, exchange: bool):
         super().__init__()
-        mha = lambda: nn.MultiheadAttention(dim, heads, batch_first=True)  # noqa: E731
+        mha = lambda: nn.MultiheadAttention(dim, heads, batch_first=True)
         self.n_self, self.self_attn = nn.LayerNorm(dim), mha()
         self.n_cross, self.cross_attn = nn.LayerNorm(dim), mha()
         if exchange:

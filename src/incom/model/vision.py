@@ -84,7 +84,6 @@ class VisionEncoder(nn.Module):
         return self.cfg.image_size // self.cfg.patch_size
 
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
-        B, V = images.shape[:2]
         x = images.flatten(0, 1).float() / 255.0
         size = self.grid * self.cfg.patch_size
         if x.shape[-2:] != (size, size):

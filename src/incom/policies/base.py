@@ -18,7 +18,7 @@ from incom.batch import Batch, validate_batch
 from incom.config import PolicyConfig, from_dict, to_dict
 from incom.normalize import Normalizer
 
-_REGISTRY: dict[str, type["Policy"]] = {}
+_REGISTRY: dict[str, type[Policy]] = {}
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 
 
@@ -32,7 +32,7 @@ def register_policy(name: str):
     return deco
 
 
-def policy_class(name: str) -> type["Policy"]:
+def policy_class(name: str) -> type[Policy]:
     import incom.policies  # noqa: F401  (fills the registry)
     if name not in _REGISTRY:
         raise ValueError(f"unknown policy {name!r}; known: {sorted(_REGISTRY)}")
@@ -57,7 +57,7 @@ class Policy(nn.Module, ABC):
         self.normalizer = Normalizer(config.action_dim, config.proprio_dim)
 
     @classmethod
-    def from_preset(cls, preset: str = "tiny", **overrides) -> "Policy":
+    def from_preset(cls, preset: str = "tiny", **overrides) -> Policy:
         from incom.config import replace
         return cls(replace(cls.preset_config(preset), **overrides))
 
@@ -108,7 +108,7 @@ class Policy(nn.Module, ABC):
         return directory
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> "Policy":
+    def load(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> Policy:
         """Load any registered policy saved by ``save``; raises ValueError on missing/corrupt files."""
         directory = Path(directory)
         meta = read_policy_meta(directory)

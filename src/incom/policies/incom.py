@@ -142,7 +142,6 @@ class InComPolicy(Policy):
     # --- encoder (once per chunk) --------------------------------------------------------------------
     def encode(self, batch: Batch, norm: dict) -> dict:
         """Observation + history -> conditioning tokens c (B, L, D), its mask, w_t and auxiliary losses."""
-        c = self.config
         patch_levels, v_global = self.vision(batch["images"])
         patch_pos = self.vision.patch_positions(batch.get("depth"), batch["intrinsics"].float(),
                                                 batch["cam_to_base"].float(), tuple(batch["images"].shape[-2:]))
