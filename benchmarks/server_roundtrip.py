@@ -2,7 +2,9 @@
 
 Obs sizes follow the tiny preset: 2 x 3x128x128 uint8 images, 2 x 128x128 depth, 1024 points (+rgb, mask),
 proprio, cameras' K and pose; the reply is a (Tp, A) chunk. The policy is a stand-in that returns zeros, so
-the number isolates serialisation + socket + server bookkeeping (what the goal, <= 5 ms, is about).
+the number isolates serialisation + socket + server bookkeeping (what the goal, <= 5 ms, is about). The server
+runs in a child process, as for a real robot; a bare websockets echo of the same bytes is printed as the floor,
+since on a small shared CPU scheduling delays from other jobs dominate both.
 
     .venv/bin/python benchmarks/server_roundtrip.py [--n 300] [--policy incom]   # --policy: also time a real one
 """
@@ -10,6 +12,7 @@ the number isolates serialisation + socket + server bookkeeping (what the goal, 
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import statistics
 import sys
@@ -22,7 +25,8 @@ from tqdm import trange
 from incom.client import PolicyClient
 from incom.config import PolicyConfig
 from incom.policies.base import Policy, register_policy
-from incom.serve.server import PolicyServer, ServerThread
+from incom.serve.server import PolicyServer
+from incom.serve.wire import packb
 from incom.testing import random_batch
 
 
@@ -48,15 +52,85 @@ def make_obs(img: int, n_points: int, S: int) -> dict:
                                          "point_mask", "proprio")}
 
 
-def measure(policy: Policy, n: int, img: int, n_points: int, threads: int) -> dict:
+def _serve_in_child(policy: Policy, img: int, n_points: int, threads: int, conn) -> None:
+    """Child process: the server, as `incom serve` runs it (its own interpreter, GIL and event loop)."""
+    import asyncio
     torch.set_num_threads(threads)
     server = PolicyServer(policy)
     server.image_size, server.n_points = img, n_points
     server.warmup(1)
+
+    async def run():
+        stop = asyncio.get_running_loop().create_future()
+        asyncio.get_running_loop().add_reader(conn.fileno(), lambda: stop.done() or stop.set_result(None))
+        await server.serve_forever("127.0.0.1", 0, stop, ready=conn.send)
+    asyncio.run(run())
+
+
+def _echo_in_child(conn) -> None:
+    """Child process: a bare websockets server that answers every frame from a worker thread (the floor)."""
+    import asyncio
+
+    from websockets.asyncio.server import serve
+    reply = packb({"actions": np.zeros((8, 13), np.float32)})
+
+    async def handler(ws):
+        async for _ in ws:
+            await ws.send(await asyncio.to_thread(lambda: reply))
+
+    async def run():
+        stop = asyncio.get_running_loop().create_future()
+        asyncio.get_running_loop().add_reader(conn.fileno(), lambda: stop.done() or stop.set_result(None))
+        async with serve(handler, "127.0.0.1", 0, max_size=None, compression=None) as server:
+            conn.send(server.sockets[0].getsockname()[1])
+            await stop
+    asyncio.run(run())
+
+
+def echo_floor(n: int, img: int, n_points: int) -> float:
+    """Median round trip (ms) of the same request bytes through a bare websockets + thread-hop echo."""
+    from websockets.sync.client import connect
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_echo_in_child, args=(child,), daemon=True)
+    proc.start()
+    frame = packb(make_obs(img, n_points, 30))
+    try:
+        port = parent.recv()
+        with connect(f"ws://127.0.0.1:{port}", max_size=None, compression=None) as ws:
+            times = []
+            for _ in range(n + 10):
+                t0 = time.perf_counter()
+                ws.send(frame)
+                ws.recv()
+                times.append((time.perf_counter() - t0) * 1e3)
+        return statistics.median(times[10:])
+    finally:
+        parent.send("stop")
+        proc.join(30)
+
+
+def measure(policy: Policy, n: int, img: int, n_points: int, threads: int) -> dict:
+    """Client here, server in a child process (a robot client is never in the server's process)."""
+    ctx = mp.get_context("spawn")
+    parent, child = ctx.Pipe()
+    proc = ctx.Process(target=_serve_in_child, args=(policy, img, n_points, threads, child), daemon=True)
+    proc.start()
+    try:
+        if not parent.poll(300):
+            raise RuntimeError("benchmark server did not start within 300 s")
+        port = parent.recv()
+        return _time_requests(policy, port, n, img, n_points, threads)
+    finally:
+        parent.send("stop")
+        proc.join(30)
+
+
+def _time_requests(policy: Policy, port: int, n: int, img: int, n_points: int, threads: int) -> dict:
     obs = make_obs(img, n_points, policy.config.proprio_dim)
     executed = np.zeros((1, policy.config.action_dim), np.float32)
     rtt, infer, prep = [], [], []
-    with ServerThread(server) as t, PolicyClient("127.0.0.1", t.port) as c:
+    with PolicyClient("127.0.0.1", port) as c:
         for i in trange(n + 10, desc=policy.name, file=sys.stderr):
             t0 = time.perf_counter()
             reply = c.infer(obs, executed_actions=executed)
@@ -88,8 +162,10 @@ def main() -> int:
         from incom.policies import make_policy
         results.append(measure(make_policy(args.policy, "tiny").eval(), max(args.n // 10, 5), args.img,
                                args.points, thread_counts[-1]))
+    floor = echo_floor(args.n, args.img, args.points)
     with open("/proc/loadavg") as f:
-        print(f"load average {f.read().split()[0]}, {os.cpu_count()} CPUs")
+        print(f"load average {f.read().split()[0]}, {os.cpu_count()} CPUs; bare websockets echo of the same "
+              f"request with a thread hop (the floor on this machine now): {floor:.2f} ms")
     for r in results:
         verdict = "met" if r["overhead_ms"] <= 5.0 else "NOT met"
         print(f"{r['policy']:>12} threads={r['threads']}: request {r['request_kb']:.0f} KiB  rtt {r['rtt_ms']:.2f} ms"

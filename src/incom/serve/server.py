@@ -14,6 +14,7 @@ import logging
 import signal
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from http import HTTPStatus
 from pathlib import Path
 
@@ -59,6 +60,8 @@ class PolicyServer:
         self.image_size = int(_config_value(cfg, ("image_size", "vision.image_size", "img_size"), DEFAULT_IMAGE_SIZE))
         self.n_points = int(_config_value(cfg, ("n_points", "num_points", "points.n_points"), DEFAULT_POINTS))
         self._lock = threading.Lock()  # one model: inference calls are serialised
+        # One worker thread: torch ops from one thread use one OpenMP team (each calling thread gets its own).
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="incom-infer")
         self._generator = torch.Generator(device=policy.device).manual_seed(seed)
         self.metadata = {
             "type": "metadata",
@@ -156,7 +159,7 @@ class PolicyServer:
             return {"error": str(e)}
         # All torch work (batch building too) runs in the worker: the event loop stays responsive, and one
         # thread doing torch ops avoids two OpenMP pools spinning against each other on small CPUs.
-        return await asyncio.to_thread(self.process, history, msg)
+        return await asyncio.get_running_loop().run_in_executor(self._executor, self.process, history, msg)
 
     @staticmethod
     def _healthz(connection, request):
