@@ -3,8 +3,9 @@
 Protocol (details in docs/serving.md): on connect the server sends a metadata map; each request is an obs map
 (numpy arrays, schema of ``incom.batch`` without the batch dim) plus optional ``executed_actions (k, A)``; each
 reply is ``{"actions": (Tp, A) float32, "server_timing": {...}}`` or ``{"error": "..."}``. ``{"reset": true}``
-clears the connection's action history. One model serves all connections: calls are serialised with a lock
-(on one CPU/GPU, batching small requests buys little and complicates per-client latency).
+clears the connection's action history. One model serves all connections: requests are processed on one worker
+thread (the event loop only does I/O) and model calls are serialised with a lock (on one CPU/GPU, batching
+small requests buys little and couples clients' latencies).
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ def _config_value(config, names: tuple[str, ...], default):
 
 
 class PolicyServer:
-    """Holds one policy; ``handle(history, msg)`` turns a decoded message into a reply (no I/O)."""
+    """Holds one policy; ``process(history, msg)`` turns a decoded message into a reply (no I/O).
+
+    ``image_size`` in the metadata is the model's input size (the policy resizes other sizes itself).
+    """
 
     def __init__(self, policy: Policy, *, seed: int = 0):
         self.policy = policy.eval()
