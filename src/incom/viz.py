@@ -223,8 +223,8 @@ def load_vision(run: str | None, preset: str | None, seed: int = 0):
         torch.manual_seed(seed)
         policy = policy_class("incom").from_preset(preset)
     vision = getattr(policy, "vision", None)
-    if not isinstance(vision, VisionEncoder):
-        raise ValueError(f"policy {policy.name!r} ({run or preset}) has no ViT image encoder (policy.vision)")
+    if not isinstance(vision, VisionEncoder):  # a wrong --run is bad input: ValueError, like the rest of the CLI
+        raise ValueError(f"policy {policy.name!r} ({run or preset}) has no ViT encoder (policy.vision)")  # noqa: TRY004
     return vision.eval()
 
 

@@ -1,6 +1,6 @@
 """Synthetic `incom eval` results for the plot tests and the docs/plots examples.
 
-Regenerate the examples: ``.venv/bin/python tests/viz/synthetic.py docs/plots [IMAGE_PNG_OR_H5]``.
+Regenerate the examples: ``.venv/bin/python tests/viz/viz_synthetic.py docs/plots [IMAGE_PNG_OR_H5]``.
 """
 
 from __future__ import annotations
