@@ -266,6 +266,7 @@ def main(args: argparse.Namespace) -> int:
     if state is not None:
         _restore_rng(state["rng"], acc, args.seed + start)
     _loop(run, loader, start, out)
+    acc.print(f"incom train: {args.steps} steps done; newest checkpoint {latest_checkpoint(out)}")
     return 0
 
 

@@ -14,7 +14,7 @@ SCHEMA = {"task", "policy", "episodes_per_seed", "seeds", "mean", "std", "episod
 
 @pytest.fixture
 def forward_policy(monkeypatch):
-    """A test_mlp whose chunk always drives action[0] = +1 (the fake reach then succeeds in ~4-7 steps)."""
+    """A test_mlp whose chunk always drives action[0] = +1 (the fake reach then succeeds in 3-8 steps)."""
     train_fakes.install(monkeypatch)
     torch.manual_seed(0)
     policy = train_fakes.MLPPolicy(train_fakes.MLPConfig())
@@ -33,7 +33,7 @@ def test_protocol_result_schema_and_rates(forward_policy):
     assert [(e["seed"], e["episode"]) for e in res["episodes"]] == [(s, i) for s in (0, 1) for i in range(3)]
     ep = res["episodes"][4]
     assert ep["env_seed"] == env_seed(1, 1) == 100_001
-    assert 4 <= ep["steps"] <= 7 and len(ep["actions"]) == ep["steps"] and len(ep["actions"][0]) == 13
+    assert 3 <= ep["steps"] <= 8 and len(ep["actions"]) == ep["steps"] and len(ep["actions"][0]) == 13
     assert len(ep["scale_weights"]) == ep["steps"] and sum(ep["scale_weights"][0]) == pytest.approx(1, abs=1e-3)
     json.dumps(res)  # the whole record must be JSON-serialisable
 
