@@ -23,15 +23,6 @@ def _stats(policy: Policy) -> dict:
     return {"action_low": [-2.0] * A, "action_high": [4.0] * A, "proprio_mean": [0.5] * S, "proprio_std": [2.0] * S}
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models run no faster on 2 threads, and a shared, loaded CI box makes OpenMP waits costly."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 @pytest.fixture(scope="module", params=NAMES)
 def policy(request) -> Policy:
     torch.manual_seed(0)
