@@ -4,8 +4,8 @@ import av
 import numpy as np
 import pytest
 import torch
-
 import train_fakes
+
 from incom.cli import main as cli_main
 from incom.evaluate import env_seed, evaluate, markdown_table
 
@@ -82,7 +82,8 @@ def test_video_of_head_camera(forward_policy, tmp_path):
 
 def test_parallel_workers_match_one_process(forward_policy, tmp_path):
     forward_policy.save(tmp_path / "policy")
-    kw = dict(seeds=(0, 1), episodes=2, make_env=train_fakes.make_env_registering, policy_dir=tmp_path / "policy")
+    kw = {"seeds": (0, 1), "episodes": 2, "make_env": train_fakes.make_env_registering,
+          "policy_dir": tmp_path / "policy"}
     one = evaluate(forward_policy, "fake_reach", **kw)
     two = evaluate(forward_policy, "fake_reach", workers=2, **kw)
     assert one["episodes"] == two["episodes"]

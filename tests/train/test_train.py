@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 import torch
+import train_fakes
 from safetensors.torch import load_file
 
-import train_fakes
 from incom import checkpoint as ck
 from incom.cli import main as cli_main
 from incom.train import ResumableBatchSampler, build_scheduler
@@ -50,7 +50,7 @@ def test_short_run_scales_warmup_to_ten_percent(capsys):
 
 def test_sampler_epochs_are_permutations_and_resume_by_step():
     s = ResumableBatchSampler(10, 3, seed=7)
-    epoch0 = sum((s.batch_at(k) for k in range(3)), [])
+    epoch0 = [i for k in range(3) for i in s.batch_at(k)]
     assert len(set(epoch0)) == 9  # no repeats within an epoch, ragged tail dropped
     assert s.batch_at(3) != s.batch_at(0)  # a new epoch reshuffles
     it = iter(ResumableBatchSampler(10, 3, seed=7, start_step=5))

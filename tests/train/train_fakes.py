@@ -21,7 +21,7 @@ import incom.data
 import incom.envs
 from incom.batch import BatchSpec
 from incom.config import PolicyConfig
-from incom.policies.base import Policy, _REGISTRY, register_policy
+from incom.policies.base import _REGISTRY, Policy, register_policy
 from incom.testing import random_batch
 
 

@@ -6,8 +6,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-import train_fakes  # noqa: E402
-from incom.cli import main  # noqa: E402
+import train_fakes
+
+from incom.cli import main
 
 if __name__ == "__main__":
     torch.set_num_threads(1)
