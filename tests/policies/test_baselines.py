@@ -131,7 +131,7 @@ def test_unknown_preset_is_rejected(name):
 def test_squared_cosine_schedule_values():
     T = 100
     betas = squared_cosine_betas(T)
-    abar = lambda s: math.cos((s / T + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    abar = lambda s: math.cos((s / T + 0.008) / 1.008 * math.pi / 2) ** 2
     assert betas[0].item() == pytest.approx(1 - abar(1) / abar(0), rel=1e-12)
     assert betas[50].item() == pytest.approx(1 - abar(51) / abar(50), rel=1e-12)
     s = NoiseScheduler(T)

@@ -7,7 +7,7 @@ Matches the settings Diffusion Policy and BRS use: ``squaredcos_cap_v2`` betas, 
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

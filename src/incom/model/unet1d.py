@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import torch
 from torch import nn
@@ -62,13 +63,13 @@ class ConditionalUnet1D(nn.Module):
             return CondResBlock1D(a, b, cond_dim, kernel, groups)
 
         self.down = nn.ModuleList()
-        for i, (a, b) in enumerate(zip(dims[:-1], dims[1:])):
+        for i, (a, b) in enumerate(pairwise(dims)):
             last = i == self.levels - 1
             self.down.append(nn.ModuleList([res(a, b), res(b, b),
                                             nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
         self.mid = nn.ModuleList([res(dims[-1], dims[-1]), res(dims[-1], dims[-1])])
         self.up = nn.ModuleList()
-        for a, b in reversed(list(zip(dims[1:-1], dims[2:]))):
+        for a, b in reversed(list(pairwise(dims[1:]))):
             self.up.append(nn.ModuleList([res(2 * b, a), res(a, a), nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
         self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, groups),
                                    nn.Conv1d(down_dims[0], action_dim, 1))

@@ -65,8 +65,8 @@ class WBVIMAPolicy(Policy):
                                            batch_first=True, norm_first=True)
         self.transformer = nn.TransformerEncoder(layer, c.n_layers, enable_nested_tensor=False)
         nb, na = len(self.base_idx), len(self.arm_idx)
-        unet = dict(down_dims=tuple(c.down_dims), step_embed_dim=c.step_embed_dim, kernel=c.kernel_size,
-                    groups=c.groups)
+        unet = {"down_dims": tuple(c.down_dims), "step_embed_dim": c.step_embed_dim,
+                "kernel": c.kernel_size, "groups": c.groups}
         self.base_head = ConditionalUnet1D(nb, D, **unet)
         self.arm_head = ConditionalUnet1D(na, D + c.horizon * nb, **unet)
         self.scheduler = NoiseScheduler(c.num_train_steps, clip_sample=c.clip_sample)
