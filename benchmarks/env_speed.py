@@ -72,10 +72,11 @@ def collect(args) -> str:
     rows = []
     for task in args.tasks:
         with tempfile.TemporaryDirectory() as out:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             stats = collect_demos(task, args.episodes, out, seed=0)
-            dt = time.perf_counter() - t0
-        rows.append(f"| collect {task} | {dt / max(stats['attempted'], 1):.1f} s per attempted demo "
+            dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+        n = max(stats["attempted"], 1)
+        rows.append(f"| collect {task} | {dt / n:.1f} s wall, {cpu / n:.1f} s CPU per attempted demo "
                     f"({stats['kept']}/{stats['attempted']} kept, incl. start-up) | {machine()} |")
         print(rows[-1], flush=True)
     return "\n".join(rows)
