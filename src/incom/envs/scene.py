@@ -190,7 +190,6 @@ class HabLiteEnv(BaseEnv):
             self.agent.robot.set_pose(sapien.Pose())
             self.agent.robot.set_qpos(torch.tensor(q[None], dtype=torch.float32))
             self.agent.robot.set_qvel(torch.zeros(1, 15))
-            self.rest_tcp_base = None
 
     def _place_objects(self, rng):
         hz = self.obj_half[2]
