@@ -70,10 +70,12 @@ class InComConfig(PolicyConfig):
 
 
 PRESETS = {
-    # CPU/test size: tiny random-init ViT (fully fine-tuned: random weights have nothing to preserve), 128-d model.
+    # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to preserve),
+    # levels = layers 2/3/4, 128-d model; ~1.4 s per batch-16 training step on one loaded core.
     "tiny": dict(dim=128, decoder_heads=4, proprio_dim=37,
-                 vision=VisionConfig(finetune="full"),
-                 points=PointsConfig(channels=(16, 32, 64), max_tokens=128, voxel_size=0.06)),
+                 vision=VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4), image_size=84,
+                                     finetune="full"),
+                 points=PointsConfig(channels=(16, 32, 64), max_tokens=96, voxel_size=0.06)),
     # Paper App. "Policy Implementation Details": DINOv2-base + rsLoRA, 256-d, 4 blocks x 8 heads, H = Tp = 8.
     "paper": dict(dim=256, proprio_dim=37, vision=PAPER_VISION,
                   points=PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)),
