@@ -16,7 +16,9 @@ import multiprocessing as mp
 import os
 import statistics
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -52,11 +54,11 @@ def make_obs(img: int, n_points: int, S: int) -> dict:
                                          "point_mask", "proprio")}
 
 
-def _serve_in_child(policy: Policy, img: int, n_points: int, threads: int, conn) -> None:
-    """Child process: the server, as `incom serve` runs it (its own interpreter, GIL and event loop)."""
+def _serve_in_child(policy_dir: str, img: int, n_points: int, threads: int, conn) -> None:
+    """Child process: the server, as `incom serve` runs it (own interpreter, GIL and event loop; loads the dir)."""
     import asyncio
     torch.set_num_threads(threads)
-    server = PolicyServer(policy)
+    server = PolicyServer(Policy.load(policy_dir))
     server.image_size, server.n_points = img, n_points
     server.warmup(1)
 
@@ -114,16 +116,22 @@ def measure(policy: Policy, n: int, img: int, n_points: int, threads: int) -> di
     """Client here, server in a child process (a robot client is never in the server's process)."""
     ctx = mp.get_context("spawn")
     parent, child = ctx.Pipe()
-    proc = ctx.Process(target=_serve_in_child, args=(policy, img, n_points, threads, child), daemon=True)
+    tmp = tempfile.TemporaryDirectory(prefix="incom-bench-")
+    policy.save(Path(tmp.name) / "policy")
+    proc = ctx.Process(target=_serve_in_child, args=(str(Path(tmp.name) / "policy"), img, n_points, threads, child),
+                       daemon=True)
     proc.start()
     try:
-        if not parent.poll(300):
-            raise RuntimeError("benchmark server did not start within 300 s")
+        while not parent.poll(1):
+            if not proc.is_alive():
+                raise RuntimeError(f"benchmark server for {policy.name} exited with code {proc.exitcode}")
         port = parent.recv()
         return _time_requests(policy, port, n, img, n_points, threads)
     finally:
-        parent.send("stop")
+        if proc.is_alive():
+            parent.send("stop")
         proc.join(30)
+        tmp.cleanup()
 
 
 def _time_requests(policy: Policy, port: int, n: int, img: int, n_points: int, threads: int) -> dict:
