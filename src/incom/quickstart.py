@@ -19,8 +19,8 @@ from incom.cli import main as cli
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
-    p.add_argument("--demos", type=int, default=20)
-    p.add_argument("--steps", type=int, default=2000, help="training steps")
+    p.add_argument("--demos", type=int, default=30)
+    p.add_argument("--steps", type=int, default=1500, help="training steps")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (one seed)")
     p.add_argument("--out", default="runs/quickstart")
