@@ -92,6 +92,7 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
     head = policy.head
     a = torch.randn(1, head.horizon, head.layout.dim, device=enc["cond"].device)
     t = torch.zeros(1, device=a.device)
+    ctx = head.net.prepare(enc["cond"], enc["cond_mask"])  # once per chunk, as the sampler does
 
     def reencode_chunk():
         x = a
@@ -102,16 +103,17 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
 
     res = {
         "encode_ms": median_ms(lambda: policy.encode(obs, policy._normalized(obs)), repeats, warmup, sync),
-        "decode_step_ms": median_ms(lambda: head.net(a, t, enc["cond"], enc["cond_mask"]), repeats, warmup, sync),
+        "decode_step_ms": median_ms(lambda: head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx), repeats, warmup,
+                                    sync),
         "reencode_chunk_ms": median_ms(reencode_chunk, max(5, repeats // 3), 1, sync),
         "flow_steps": head.steps,
     }
     if compile_:
-        eager = head.net(a, t, enc["cond"], enc["cond_mask"])
+        eager = head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx)
         compiled = torch.compile(head.net)
-        got = compiled(a, t, enc["cond"], enc["cond_mask"])
+        got = compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx)
         res["compile_max_abs_diff"] = float((got - eager).abs().max())
-        res["compiled_decode_step_ms"] = median_ms(lambda: compiled(a, t, enc["cond"], enc["cond_mask"]),
+        res["compiled_decode_step_ms"] = median_ms(lambda: compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx),
                                                    repeats, warmup, sync)
     return res
 

@@ -94,3 +94,20 @@ def test_branch_loss_is_sum_of_branch_means_and_respects_mask():
     loss, parts = branch_mse(pred, target, FETCH, mask)
     assert parts["base"].item() == pytest.approx(4.0) and parts["arm"].item() == 0.0
     assert loss.item() == pytest.approx(4.0)
+
+
+def test_cached_attention_equals_nn_multihead_attention():
+    from incom.model.dcfm import attend, project_kv
+
+    torch.manual_seed(0)
+    mha = torch.nn.MultiheadAttention(D, 4, batch_first=True)
+    x, ctx = torch.randn(B, 3, D), torch.randn(B, 6, D)
+    mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
+    ref = mha(x, ctx, ctx, key_padding_mask=~mask, need_weights=False)[0]
+    assert torch.allclose(attend(mha, x, project_kv(mha, ctx), mask), ref, atol=1e-5)
+
+
+def test_prepared_conditioning_gives_the_same_velocity():
+    dec = decoder().eval()
+    a, t, c, m = inputs()
+    assert torch.allclose(dec(a, t, c, m), dec(a, t, c, m, ctx=dec.prepare(c, m)), atol=1e-6)

@@ -10,6 +10,7 @@ Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from incom.layout import ActionLayout
@@ -29,6 +30,26 @@ class TrendToken(nn.Module):
         return torch.cat([self.token.expand(x.shape[0], -1, -1), x], dim=1)
 
 
+def _heads(x: torch.Tensor, h: int) -> torch.Tensor:
+    return x.unflatten(-1, (h, -1)).transpose(1, 2)  # (B, L, D) -> (B, h, L, D/h)
+
+
+def project_kv(mha: nn.MultiheadAttention, x: torch.Tensor):
+    """Keys and values of ``mha`` for context ``x``: computed once per chunk for the fixed conditioning."""
+    D, h = mha.embed_dim, mha.num_heads
+    w, b = mha.in_proj_weight, mha.in_proj_bias
+    return _heads(F.linear(x, w[D:2 * D], b[D:2 * D]), h), _heads(F.linear(x, w[2 * D:], b[2 * D:]), h)
+
+
+def attend(mha: nn.MultiheadAttention, x, kv, key_mask=None) -> torch.Tensor:
+    """``mha(x, ctx, ctx)`` from precomputed (k, v), with nn.MultiheadAttention's weights (same state dict)."""
+    D, h = mha.embed_dim, mha.num_heads
+    q = _heads(F.linear(x, mha.in_proj_weight[:D], mha.in_proj_bias[:D]), h)
+    mask = None if key_mask is None else key_mask[:, None, None, :]
+    out = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
+    return mha.out_proj(out.transpose(1, 2).flatten(2))
+
+
 class BranchBlock(nn.Module):
     """Pre-norm block; ``exchange`` is the inter-branch cross-attention (absent where nothing is exchanged)."""
 
@@ -42,15 +63,14 @@ class BranchBlock(nn.Module):
         self.n_ff = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
 
-    def attend(self, x, cond, cond_mask):
+    def attend(self, x, cond_kv, cond_mask):
         h = self.n_self(x)
-        x = x + self.self_attn(h, h, h, need_weights=False)[0]
-        h = self.n_cross(x)
-        return x + self.cross_attn(h, cond, cond, key_padding_mask=~cond_mask, need_weights=False)[0]
+        x = x + attend(self.self_attn, h, project_kv(self.self_attn, h))
+        return x + attend(self.cross_attn, self.n_cross(x), cond_kv, cond_mask)
 
     def exchange(self, x, other):
         kv = self.n_kv(other)
-        return x + self.x_attn(self.n_x(x), kv, kv, need_weights=False)[0]
+        return x + attend(self.x_attn, self.n_x(x), project_kv(self.x_attn, kv))
 
     def ff(self, x):
         return x + self.ffn(self.n_ff(x))
@@ -99,27 +119,37 @@ class DCFMDecoder(nn.Module):
         self.base = Branch(len(layout.base), dim, heads, blocks, horizon, trend_token, exchange and mode == "dcfm")
         self.arm = Branch(len(layout.arm), dim, heads, blocks, horizon, trend_token, exchange)
 
-    def forward(self, a_t, t, cond, cond_mask):
+    def branches(self) -> list[Branch]:
+        return [self.shared] if self.mode == "shared" else [self.base, self.arm]
+
+    def prepare(self, cond: torch.Tensor, cond_mask: torch.Tensor) -> dict:
+        """Per-block keys/values of the conditioning; the sampler computes them once per chunk, not per step."""
+        kv = {id(b): [project_kv(blk.cross_attn, cond) for blk in b.blocks] for b in self.branches()}
+        return {"cond": cond, "mask": cond_mask, "kv": kv}
+
+    def forward(self, a_t, t, cond, cond_mask, ctx: dict | None = None):
+        ctx = ctx if ctx is not None else self.prepare(cond, cond_mask)
         temb = self.time_mlp(time_embedding(t, self.dim))
         if self.mode == "shared":
             x = self.shared.start(a_t, temb)
-            for blk in self.shared.blocks:
-                x = blk.ff(blk.attend(x, cond, cond_mask))
+            for blk, kv in zip(self.shared.blocks, ctx["kv"][id(self.shared)]):
+                x = blk.ff(blk.attend(x, kv, cond_mask))
             return self.shared.finish(x)
         xb = self.base.start(a_t[..., list(self.layout.base)], temb)
         xa = self.arm.start(a_t[..., list(self.layout.arm)], temb)
         if self.mode == "sequential":
-            xb, xa = self._sequential(xb, xa, cond, cond_mask)
+            xb, xa = self._sequential(xb, xa, ctx)
         else:
-            xb, xa = self._parallel(xb, xa, cond, cond_mask)
+            xb, xa = self._parallel(xb, xa, ctx)
         v = a_t.new_zeros(a_t.shape)
         v[..., list(self.layout.base)] = self.base.finish(xb)
         v[..., list(self.layout.arm)] = self.arm.finish(xa)
         return v
 
-    def _parallel(self, xb, xa, cond, cond_mask):
-        for bb, ab in zip(self.base.blocks, self.arm.blocks):
-            xb, xa = bb.attend(xb, cond, cond_mask), ab.attend(xa, cond, cond_mask)
+    def _parallel(self, xb, xa, ctx):
+        kv_b, kv_a, mask = ctx["kv"][id(self.base)], ctx["kv"][id(self.arm)], ctx["mask"]
+        for bb, ab, kb, ka in zip(self.base.blocks, self.arm.blocks, kv_b, kv_a):
+            xb, xa = bb.attend(xb, kb, mask), ab.attend(xa, ka, mask)
             from_base, from_arm = self.base.summary(xb), self.arm.summary(xa)
             if self.stop_gradient:  # forward information only: no gradient from one branch's loss into the other
                 from_base, from_arm = from_base.detach(), from_arm.detach()
@@ -128,12 +158,12 @@ class DCFMDecoder(nn.Module):
             xb, xa = bb.ff(new_xb), ab.ff(new_xa)
         return xb, xa
 
-    def _sequential(self, xb, xa, cond, cond_mask):
-        for blk in self.base.blocks:
-            xb = blk.ff(blk.attend(xb, cond, cond_mask))
+    def _sequential(self, xb, xa, ctx):
+        for blk, kv in zip(self.base.blocks, ctx["kv"][id(self.base)]):
+            xb = blk.ff(blk.attend(xb, kv, ctx["mask"]))
         base_out = self.base.norm(self.base.actions(xb))  # the arm decoder reads the finished base decoding
-        memory = torch.cat([cond, base_out], dim=1)
-        mask = torch.cat([cond_mask, cond_mask.new_ones(base_out.shape[:2])], dim=1)
+        memory = torch.cat([ctx["cond"], base_out], dim=1)
+        mask = torch.cat([ctx["mask"], ctx["mask"].new_ones(base_out.shape[:2])], dim=1)
         for blk in self.arm.blocks:
-            xa = blk.ff(blk.attend(xa, memory, mask))
+            xa = blk.ff(blk.attend(xa, project_kv(blk.cross_attn, memory), mask))
         return xb, xa

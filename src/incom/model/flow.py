@@ -57,8 +57,10 @@ class FlowHead(nn.Module):
         B = cond.shape[0]
         a = noise if noise is not None else torch.randn(B, self.horizon, self.layout.dim, generator=generator,
                                                         device=cond.device)
+        ctx = self.net.prepare(cond, cond_mask) if hasattr(self.net, "prepare") else None
         dt = 1.0 / self.steps
         for i in range(self.steps):
             t = torch.full((B,), i * dt, device=cond.device)
-            a = a + dt * self.net(a, t, cond, cond_mask)
+            v = self.net(a, t, cond, cond_mask, ctx=ctx) if ctx is not None else self.net(a, t, cond, cond_mask)
+            a = a + dt * v
         return a
