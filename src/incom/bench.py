@@ -8,6 +8,8 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import os
+import platform
 import resource
 import statistics
 import sys
@@ -31,6 +33,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     lat.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     lat.add_argument("--compile", action="store_true", help="also time torch.compile'd decoder (checked equal)")
     lat.add_argument("--json", dest="json_path", help="write the figures here")
+    lat.add_argument("--md", dest="md_path", help="write the table (with command, machine and load) here")
 
 
 def median_ms(fn, repeats: int, warmup: int, sync) -> float:
@@ -168,4 +171,11 @@ def main(args) -> int:
     if args.json_path:
         with open(args.json_path, "w") as f:
             json.dump(result, f, indent=2)
+    if args.md_path:
+        load = " ".join(f"{x:.1f}" for x in os.getloadavg())
+        header = (f"<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: {result['command']} | "
+                  f"{platform.machine()}, {os.cpu_count()} cores, {args.threads} torch threads, "
+                  f"load average {load} -->")
+        with open(args.md_path, "w") as f:
+            f.write(f"{header}\n\n{table(rows)}\n")
     return 1 if any("error" in r for r in rows) else 0
