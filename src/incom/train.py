@@ -135,6 +135,20 @@ def _build_policy(args, ckpt: Path | None):
     return make_policy(args.policy, args.preset, **_parse_overrides(args.set))
 
 
+def _match_dataset(policy, dataset, args, acc):
+    """Take the proprio size from the data unless --set gave one; a different action size is a layout error."""
+    from incom.policies import make_policy
+    action_dim, proprio_dim = getattr(dataset, "action_dim", None), getattr(dataset, "proprio_dim", None)
+    if action_dim is not None and action_dim != policy.config.action_dim:
+        raise ValueError(f"the data has {action_dim}-D actions but layout {policy.config.layout!r} is "
+                         f"{policy.config.action_dim}-D; pass --set layout=NAME (fetch, cobot_magic)")
+    overrides = _parse_overrides(args.set)
+    if proprio_dim in (None, policy.config.proprio_dim) or "proprio_dim" in overrides:
+        return policy
+    acc.print(f"incom train: proprio_dim {policy.config.proprio_dim} -> {proprio_dim} (from the data)")
+    return make_policy(args.policy, args.preset, **{**overrides, "proprio_dim": proprio_dim})
+
+
 def _build_dataset(args, config):
     from incom import data
     if not args.data:
@@ -242,6 +256,7 @@ def main(args: argparse.Namespace) -> int:
     policy = _build_policy(args, ckpt)
     dataset = _build_dataset(args, policy.config)
     if state is None:
+        policy = _match_dataset(policy, dataset, args, acc)
         policy.set_normalization(dataset.stats())
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=args.lr)

@@ -164,3 +164,19 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     for key in ema_a:
         assert torch.equal(ema_a[key], ema_b[key]), key
     assert not torch.equal(ema_a["net.0.weight"], raw_a["net.0.weight"])  # EMA really is a different average
+
+
+def test_policy_takes_proprio_size_from_data_and_rejects_wrong_action_size():
+    import argparse
+    from types import SimpleNamespace
+
+    from incom.policies import make_policy
+    from incom.train import _match_dataset
+
+    acc = SimpleNamespace(print=lambda *a: None)
+    args = argparse.Namespace(policy="act", preset="tiny", set=[])
+    policy = make_policy("act", "tiny")
+    matched = _match_dataset(policy, SimpleNamespace(action_dim=13, proprio_dim=5), args, acc)
+    assert matched.config.proprio_dim == 5
+    with pytest.raises(ValueError, match="layout"):
+        _match_dataset(policy, SimpleNamespace(action_dim=16, proprio_dim=5), args, acc)
