@@ -53,7 +53,10 @@ class IncomEnv:
     def convert(self, raw: dict) -> dict[str, np.ndarray]:
         if not self.render:
             return {"proprio": self._proprio(raw)}
-        return convert_obs(raw, n_points=self.n_points, generator=self.generator, cameras=self.cameras)
+        # The articulation root's world pose places the cameras in the base frame (MS-HAB's scenes move it).
+        root = self.unwrapped.agent.robot.pose.raw_pose[0].cpu().numpy()
+        return convert_obs(raw, n_points=self.n_points, generator=self.generator, cameras=self.cameras,
+                           root_pose=root)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         raw, info = self.env.reset(seed=seed, options=options)
