@@ -1,22 +1,27 @@
 """Our analogues of the paper's Tables 1, 3 and 4 on the embedded HabLite suite.
 
-Trains every method on the same demos of each task with ``incom train``, evaluates it with ``incom eval``, and
-writes ``tables.md`` + ``tables.json`` (rows: method, task, mean, std). Resumable: finished (method, task) pairs
-are skipped, so a killed run continues where it stopped. Example (the command recorded in tables.md):
-
-    python benchmarks/tables.py --tasks close --demos 20 --steps 1500 --episodes 10 --seeds 0
+Trains every method on the same demos of each task with ``incom train``, evaluates it with ``incom eval``
+(rollout success plus the action MSE on held-out demos of other seeds), and writes ``tables.md`` + ``tables.json``.
+Runs go ``--jobs`` at a time with ``--threads`` torch threads each (on 2 cores, two 1-thread runs beat one
+2-thread run). Resumable: finished (method, task) pairs are skipped, a killed run resumes from its checkpoint.
+Table 1 covers ``--tasks``; Tables 3 and 4 (InCoM ablations) cover ``--ablation-tasks``. The command that made
+the committed tables is written at the top of ``tables.md``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import shlex
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
+
+from tqdm import tqdm
 
 ROOT = Path(__file__).resolve().parent.parent
 INCOM = [sys.executable, "-m", "incom"]
@@ -45,84 +50,144 @@ def slug(label: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in label.lower()).strip("_")
 
 
-def run(cmd: list[str]) -> None:
+def run(cmd: list[str], log: Path | None = None, threads: int | None = None) -> None:
+    """Run one CLI stage; with ``log`` its output goes to that file (parallel jobs would interleave)."""
     print("+", shlex.join(cmd), flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT)
+    env = os.environ | ({"OMP_NUM_THREADS": str(threads)} if threads else {})
+    if log is None:
+        subprocess.run(cmd, check=True, cwd=ROOT, env=env)
+        return
+    with log.open("a") as f:
+        f.write(f"+ {shlex.join(cmd)}\n")
+        f.flush()
+        code = subprocess.run(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+    if code:
+        raise RuntimeError(f"{shlex.join(cmd)} failed (exit {code}); see {log}")
 
 
-def train_and_eval(label, policy, overrides, task, demos: Path, work: Path, a) -> dict:
-    out = work / task / slug(label)
+def collect(task: str, n: int, out: Path, seed: int, a) -> Path:
+    run(INCOM + ["collect", "--task", task, "--episodes", str(n), "--out", str(out), "--seed", str(seed),
+                 "--workers", str(a.jobs)])
+    return out
+
+
+def train_and_eval(label, policy, overrides, task, demos: Path, heldout: Path | None, a) -> dict:
+    out = Path(a.work) / task / slug(label)
     result = out / "eval.json"
     if result.exists():
         return json.loads(result.read_text())
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
     cmd = INCOM + ["train", "--data", str(demos), "--policy", policy, "--preset", "tiny", "--out", str(out / "run"),
                    "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--lr", str(a.lr),
-                   "--warmup", str(a.warmup), "--save-every", str(a.steps), "--num-workers", "0"]
+                   "--warmup", str(a.warmup), "--save-every", str(max(1, a.steps // 4)), "--num-workers", "0"]
     cmd += [x for o in overrides for x in ("--set", o)]
     if (out / "run" / "checkpoints").exists():
         cmd.append("--resume")
-    run(cmd)
-    run(INCOM + ["eval", "--run", str(out / "run"), "--task", task, "--episodes", str(a.episodes),
-                 "--seeds", *map(str, a.seeds), "--out", str(result)])
-    return json.loads(result.read_text())
+    run(cmd, out / "log.txt", a.threads)
+    t1 = time.time()
+    ev = INCOM + ["eval", "--run", str(out / "run"), "--task", task, "--episodes", str(a.episodes),
+                  "--seeds", *map(str, a.seeds), "--execute", str(a.execute), "--out", str(out / "eval.tmp.json")]
+    ev += ["--heldout", str(heldout), "--heldout-samples", str(a.heldout_samples)] if heldout else []
+    run(ev, out / "log.txt", a.threads)
+    res = json.loads((out / "eval.tmp.json").read_text()) | {"train_s": t1 - t0, "eval_s": time.time() - t1}
+    result.write_text(json.dumps(res, indent=1))
+    (out / "eval.tmp.json").unlink()
+    return res
 
 
-def markdown(rows: list[dict], tasks: list[str], header: str) -> str:
-    lines = [header, ""]
+def _cell(r: dict | None) -> str:
+    if r is None:
+        return "not run"
+    mse = f" · {r['heldout_mse']:.3f}" if r.get("heldout_mse") is not None else ""
+    return f"{100 * r['mean']:.0f} ± {100 * r['std']:.0f}{mse}"
+
+
+def markdown(rows: list[dict], tasks: dict[str, list[str]], header: str) -> str:
+    lines = [header, "", "Cells: success % (mean ± std over seeds) · held-out action MSE (normalised units, lower is "
+             "better). `mean` averages the tasks of that row.", ""]
     for table, title in (("1", "Table 1 analogue: methods x tasks"), ("3", "Table 3 analogue: component ablations"),
                          ("4", "Table 4 analogue: fine-grained ablations")):
         sel = [r for r in rows if r["table"] == table]
         if not sel:
             continue
-        lines += [f"### {title}", "", "| method | " + " | ".join(tasks) + " | mean |",
-                  "|---|" + "---|" * (len(tasks) + 1)]
+        cols = tasks[table]
+        lines += [f"### {title}", "", "| method | " + " | ".join(cols) + " | mean success % | mean MSE |",
+                  "|---|" + "---|" * (len(cols) + 2)]
         for label in dict.fromkeys(r["method"] for r in sel):
-            cells, means = [], []
-            for task in tasks:
-                r = next((r for r in sel if r["method"] == label and r["task"] == task), None)
-                cells.append(f"{100 * r['mean']:.1f} ± {100 * r['std']:.1f}" if r else "not run")
-                means += [r["mean"]] if r else []
-            avg = f"{100 * sum(means) / len(means):.1f}" if len(means) == len(tasks) else "-"
-            lines.append(f"| {label} | " + " | ".join(cells) + f" | {avg} |")
+            found = [next((r for r in sel if r["method"] == label and r["task"] == t), None) for t in cols]
+            done = [r for r in found if r]
+            succ = f"{100 * sum(r['mean'] for r in done) / len(done):.1f}" if len(done) == len(cols) else "-"
+            mses = [r["heldout_mse"] for r in done if r.get("heldout_mse") is not None]
+            mse = f"{sum(mses) / len(mses):.3f}" if len(mses) == len(cols) else "-"
+            lines.append(f"| {label} | " + " | ".join(map(_cell, found)) + f" | {succ} | {mse} |")
         lines.append("")
     return "\n".join(lines)
 
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=["close"])
+    p.add_argument("--tasks", nargs="+", default=["pick", "place", "open", "close"], help="Table 1 tasks")
+    p.add_argument("--ablation-tasks", nargs="+", default=["close"], help="tasks of Tables 3 and 4")
     p.add_argument("--tables", nargs="+", default=["1", "3", "4"])
     p.add_argument("--demos", type=int, default=20)
+    p.add_argument("--heldout-demos", type=int, default=5, help="extra demos (other seeds) for the held-out MSE")
+    p.add_argument("--heldout-samples", type=int, default=64)
     p.add_argument("--demo-dir", default=str(ROOT / "runs" / "tables" / "demos"))
-    p.add_argument("--steps", type=int, default=1500)
+    p.add_argument("--steps", type=int, default=1000)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--warmup", type=int, default=100)
-    p.add_argument("--episodes", type=int, default=10)
+    p.add_argument("--episodes", type=int, default=5)
     p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--execute", type=int, default=4, help="actions run per chunk before re-planning")
+    p.add_argument("--jobs", type=int, default=2, help="(method, task) runs in parallel")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per run")
     p.add_argument("--work", default=str(ROOT / "runs" / "tables"))
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     a = p.parse_args()
-    t0, rows = time.time(), []
+    t0 = time.time()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout
     header = (f"<!-- command: python benchmarks/tables.py {shlex.join(sys.argv[1:])} | commit {commit.strip()} | "
-              f"machine: {platform.node()} {platform.machine()}, {len(__import__('os').sched_getaffinity(0))} "
-              f"cores, CPU | {a.demos} demos/task, {a.steps} steps (batch {a.batch_size}, lr {a.lr}), "
-              f"{a.episodes} episodes x seeds {a.seeds} -->")
+              f"machine: {platform.node()} {platform.machine()}, {len(os.sched_getaffinity(0))} cores, CPU, "
+              f"{a.jobs} runs in parallel x {a.threads} thread(s) | {a.demos} demos/task (+{a.heldout_demos} "
+              f"held out), tiny preset, {a.steps} steps (batch {a.batch_size}, lr {a.lr}), {a.episodes} episodes "
+              f"x seeds {a.seeds}, re-plan every {a.execute} -->")
+    tasks = {"1": a.tasks, "3": a.ablation_tasks, "4": a.ablation_tasks}
+    jobs = [(table, label, pol, ov, task) for (table, label), (pol, ov) in METHODS.items() if table in a.tables
+            for task in tasks[table]]
+    data = {}
+    for task in dict.fromkeys(j[4] for j in jobs):
+        demos = collect(task, a.demos, Path(a.demo_dir) / task, 1000, a)
+        held = collect(task, a.heldout_demos, Path(a.demo_dir) / f"{task}_heldout", 9000, a) \
+            if a.heldout_demos else None
+        data[task] = (demos, held)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    for task in a.tasks:
-        demos = Path(a.demo_dir) / task
-        run(INCOM + ["collect", "--task", task, "--episodes", str(a.demos), "--out", str(demos)])
-        for (table, label), (policy, overrides) in METHODS.items():
-            if table not in a.tables:
-                continue
-            res = train_and_eval(label, policy, overrides, task, demos, Path(a.work), a)
-            rows.append({"table": table, "method": label, "policy": policy, "overrides": overrides, "task": task,
-                         "mean": res["mean"], "std": res["std"], "episodes": a.episodes, "seeds": a.seeds})
-            wall = f"{(time.time() - t0) / 60:.0f} min so far"
-            (out / "tables.md").write_text(markdown(rows, a.tasks, header + f"\n<!-- wall time: {wall} -->"))
-            (out / "tables.json").write_text(json.dumps({"command": header, "rows": rows}, indent=1))
+    rows: list[dict] = []
+
+    def write() -> None:
+        order = {(j[1], j[4]): i for i, j in enumerate(jobs)}
+        rows.sort(key=lambda r: order[(r["method"], r["task"])])
+        wall = f"{(time.time() - t0) / 60:.0f} min, {len(rows)}/{len(jobs)} runs"
+        (out / "tables.md").write_text(markdown(rows, tasks, header + f"\n<!-- wall time: {wall} -->"))
+        (out / "tables.json").write_text(json.dumps({"command": header, "wall_min": (time.time() - t0) / 60,
+                                                     "rows": rows}, indent=1))
+
+    def one(job) -> dict:
+        table, label, policy, overrides, task = job
+        res = train_and_eval(label, policy, overrides, task, *data[task], a)
+        held = res.get("heldout", {})
+        return {"table": table, "method": label, "policy": policy, "overrides": overrides, "task": task,
+                "mean": res["mean"], "std": res["std"], "episodes": a.episodes, "seeds": a.seeds,
+                "heldout_mse": held.get("mse"), "heldout_mse_base": held.get("mse_base"),
+                "heldout_mse_arm": held.get("mse_arm"), "train_s": res.get("train_s"), "eval_s": res.get("eval_s")}
+
+    with ThreadPoolExecutor(a.jobs) as pool:
+        for fut in tqdm(as_completed([pool.submit(one, j) for j in jobs]), total=len(jobs), desc="tables",
+                        dynamic_ncols=True):
+            rows.append(fut.result())
+            write()
     print((out / "tables.md").read_text())
     return 0
 

@@ -216,6 +216,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     # Measured on 2 cores (pick, 160 steps): 2 processes 1.13 vs 1 process 1.08 env steps/s, so 1 by default.
     p.add_argument("--workers", type=int, default=1, help="parallel env processes (pays off on many cores)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    p.add_argument("--heldout", nargs="+", help="demo folders the policy never trained on: also report the "
+                   "held-out action MSE (incom.heldout)")
+    p.add_argument("--heldout-samples", type=int, default=128)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -230,6 +233,13 @@ def main(args: argparse.Namespace) -> int:
                       video_dir=Path(args.video) if args.video else None, n_points=args.n_points,
                       workers=args.workers, policy_dir=policy_dir)
     result.update(run=str(args.run), policy_dir=str(policy_dir), command=shlex.join(sys.argv))
+    if args.heldout:
+        from incom.data import make_dataset
+        from incom.heldout import heldout_error
+        data = make_dataset([Path(d) for d in args.heldout], policy.config)
+        result["heldout"] = heldout_error(policy, data, samples=args.heldout_samples) | {"data": args.heldout}
+        print(f"held-out action MSE {result['heldout']['mse']:.4f} (base {result['heldout']['mse_base']:.4f}, "
+              f"arm {result['heldout']['mse_arm']:.4f})")
     out = Path(args.out) if args.out else Path(args.run) / "eval" / f"{args.task}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))

@@ -20,12 +20,12 @@ from incom.cli import main as cli
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
-    p.add_argument("--steps", type=int, default=1500, help="training steps")
+    p.add_argument("--steps", type=int, default=1200, help="training steps")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (one seed)")
     p.add_argument("--execute", type=int, default=4, help="actions run per Tp=8 chunk before re-planning")
     p.add_argument("--out", default="runs/quickstart")
-    p.add_argument("--workers", type=int, default=1, help="simulator processes for collection")
+    p.add_argument("--workers", type=int, default=2, help="simulator processes for collection and evaluation")
 
 
 def stage(name: str, argv: list[str], timings: dict) -> None:
@@ -50,7 +50,8 @@ def main(args) -> int:
         train.append("--resume")
     stage("train", train, timings)
     stage("eval", ["eval", "--run", str(run), "--task", args.task, "--episodes", str(args.episodes),
-                   "--seeds", "0", "--execute", str(args.execute), "--out", str(result)], timings)
+                   "--seeds", "0", "--execute", str(args.execute), "--workers", str(args.workers),
+                   "--out", str(result)], timings)
     plot = out / "scale_weights.png"
     stage("plot", ["plot", "scale-weights", "--eval", str(result), "--out", str(plot)], timings)
     rate = json.loads(result.read_text())["mean"]

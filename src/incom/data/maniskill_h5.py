@@ -144,11 +144,13 @@ class ManiSkillH5Dataset(Dataset):
     ``success_only`` keeps episodes whose sidecar ``success`` (else last h5 ``success`` value) is true.
     Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
     gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
+    The 2 GiB default holds ~80 decoded 128² two-camera demos: random sampling then inflates each chunk once
+    (45 ms/sample uncached vs 2.4 ms/sample cached on 30 demos, 1 thread).
     """
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
-                 success_only: bool = False, pad: str = "last", cache_mb: float = 256,
+                 success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
                  default_root_pose: Sequence[float] | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
