@@ -20,7 +20,7 @@ from incom.cli import main as cli
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
-    p.add_argument("--steps", type=int, default=1200, help="training steps")
+    p.add_argument("--steps", type=int, default=1500, help="training steps")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (one seed)")
     p.add_argument("--execute", type=int, default=4, help="actions run per Tp=8 chunk before re-planning")

@@ -167,7 +167,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--task", required=True, choices=["pick", "place", "open", "close"])
     parser.add_argument("--episodes", type=int, required=True, help="number of demos to keep")
     parser.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
-    parser.add_argument("--seed", type=int, default=0, help="first episode seed; seeds are tried in order")
+    # incom eval uses env seeds s*100000 + episode (0.. for seed 0): demos from 1000 stay out of those scenes.
+    parser.add_argument("--seed", type=int, default=1000, help="first episode seed; seeds are tried in order")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (one simulator each)")
     parser.add_argument("--keep-all", action="store_true", help="also keep failed episodes")
 
