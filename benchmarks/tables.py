@@ -92,6 +92,7 @@ def train_and_eval(label, policy, overrides, task, demos: Path, heldout: Path | 
     run(ev, out / "log.txt", a.threads)
     res = json.loads((out / "eval.tmp.json").read_text()) | {"train_s": t1 - t0, "eval_s": time.time() - t1}
     result.write_text(json.dumps(res, indent=1))
+    (out / "eval.tmp.md").replace(out / "eval.md")
     (out / "eval.tmp.json").unlink()
     return res
 
