@@ -60,7 +60,8 @@ def run(cmd: list[str], log: Path | None = None, threads: int | None = None) -> 
     with log.open("a") as f:
         f.write(f"+ {shlex.join(cmd)}\n")
         f.flush()
-        code = subprocess.run(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT).returncode
+        code = subprocess.run(cmd, cwd=ROOT, env=env, stdout=f, stderr=subprocess.STDOUT,
+                              check=False).returncode
     if code:
         raise RuntimeError(f"{shlex.join(cmd)} failed (exit {code}); see {log}")
 
@@ -105,13 +106,17 @@ def _cell(r: dict | None) -> str:
 
 
 def markdown(rows: list[dict], tasks: dict[str, list[str]], header: str) -> str:
-    lines = [header, "", "Cells: success % (mean ± std over seeds) · held-out action MSE (normalised units, lower is "
-             "better). `mean` averages the tasks of that row.", ""]
+    legend = ("Cells: success % (mean ± std over seeds) · held-out action MSE (normalised units, lower is better). "
+              "`mean` averages the tasks of that row.")
+    lines = [header, "", legend, ""]
     for table, title in (("1", "Table 1 analogue: methods x tasks"), ("3", "Table 3 analogue: component ablations"),
                          ("4", "Table 4 analogue: fine-grained ablations")):
         sel = [r for r in rows if r["table"] == table]
         if not sel:
             continue
+        if table != "1":  # the full model's Table 1 runs are the reference the ablations are read against
+            sel = [r | {"method": "InCoM (full, from Table 1)"} for r in rows
+                   if r["table"] == "1" and r["method"] == "InCoM" and r["task"] in tasks[table]] + sel
         cols = tasks[table]
         lines += [f"### {title}", "", "| method | " + " | ".join(cols) + " | mean success % | mean MSE |",
                   "|---|" + "---|" * (len(cols) + 2)]
@@ -124,6 +129,15 @@ def markdown(rows: list[dict], tasks: dict[str, list[str]], header: str) -> str:
             lines.append(f"| {label} | " + " | ".join(map(_cell, found)) + f" | {succ} | {mse} |")
         lines.append("")
     return "\n".join(lines)
+
+
+def render(out: Path, a) -> int:
+    saved = json.loads((out / "tables.json").read_text())
+    tasks = {"1": a.tasks, "3": a.ablation_tasks, "4": a.ablation_tasks}
+    header = saved["command"] + f"\n<!-- wall time: {saved['wall_min']:.0f} min, {len(saved['rows'])} runs -->"
+    (out / "tables.md").write_text(markdown(saved["rows"], tasks, header))
+    print((out / "tables.md").read_text())
+    return 0
 
 
 def main() -> int:
@@ -146,9 +160,13 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads per run")
     p.add_argument("--work", default=str(ROOT / "runs" / "tables"))
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
+    p.add_argument("--render", action="store_true", help="only rewrite tables.md from the existing tables.json")
     a = p.parse_args()
+    if a.render:
+        return render(Path(a.out), a)
     t0 = time.time()
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
+                            check=False).stdout
     header = (f"<!-- command: python benchmarks/tables.py {shlex.join(sys.argv[1:])} | commit {commit.strip()} | "
               f"machine: {platform.node()} {platform.machine()}, {len(os.sched_getaffinity(0))} cores, CPU, "
               f"{a.jobs} runs in parallel x {a.threads} thread(s) | {a.demos} demos/task (+{a.heldout_demos} "
