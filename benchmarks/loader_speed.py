@@ -51,7 +51,7 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=320, help="samples timed per setting")
     p.add_argument("--compression", choices=("gzip", "none"), default="gzip")
     p.add_argument("--workers", type=int, nargs="+", default=[0, 2])
-    p.add_argument("--cache-mb", type=int, default=256, help="decoded-chunk cache per process (0 = off)")
+    p.add_argument("--cache-mb", type=int, default=2048, help="decoded-chunk cache per process (0 = off)")
     p.add_argument("--sequential", action="store_true", help="read in order instead of shuffled")
     args = p.parse_args()
     torch.set_num_threads(1)

@@ -145,7 +145,7 @@ class ManiSkillH5Dataset(Dataset):
     Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
     gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
     The 2 GiB default holds ~80 decoded 128² two-camera demos: random sampling then inflates each chunk once
-    (45 ms/sample uncached vs 2.4 ms/sample cached on 30 demos, 1 thread).
+    (``benchmarks/cache_speed.py`` on 30 demos: 2.4 ms/sample warm vs 31 ms with 256 MB, 19 ms with no cache).
     """
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
