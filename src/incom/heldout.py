@@ -18,6 +18,8 @@ def heldout_error(policy, dataset, *, samples: int = 128, batch_size: int = 16, 
     """MSE of ``policy.predict_action_chunk`` against the dataset's target chunks on ``samples`` random windows."""
     if len(dataset) == 0:
         raise ValueError("heldout_error: the held-out dataset is empty")
+    if samples < 1 or batch_size < 1:
+        raise ValueError(f"heldout_error: samples and batch_size must be >= 1, got {samples}, {batch_size}")
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(dataset), generator=g)[:samples].tolist()
     loader = DataLoader(Subset(dataset, idx), batch_size=batch_size, shuffle=False)

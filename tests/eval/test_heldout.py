@@ -50,5 +50,7 @@ def test_perfect_prediction_is_zero_and_bad_shapes_are_named():
     assert heldout_error(ConstantPolicy(target.clone()), data)["mse"] == pytest.approx(0.0, abs=1e-12)
     with pytest.raises(ValueError, match="predicted"):
         heldout_error(ConstantPolicy(torch.zeros(4, 13)), data)
+    with pytest.raises(ValueError, match="samples"):
+        heldout_error(ConstantPolicy(target), data, samples=0)
     with pytest.raises(ValueError, match="empty"):
         heldout_error(ConstantPolicy(target), [])
