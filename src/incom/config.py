@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import dataclasses
 import typing
 from dataclasses import dataclass, field
@@ -71,4 +72,18 @@ def replace(cfg, **overrides):
     return dataclasses.replace(cfg, **flat)
 
 
-__all__ = ["PolicyConfig", "field", "from_dict", "replace", "to_dict"]
+def parse_overrides(items: list[str]) -> dict:
+    """``--set key=value`` items -> {key: value}; values are JSON where they parse, bare strings otherwise."""
+    out = {}
+    for item in items:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set expects key=value, got {item!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw  # bare strings need no JSON quotes
+    return out
+
+
+__all__ = ["PolicyConfig", "field", "from_dict", "parse_overrides", "replace", "to_dict"]

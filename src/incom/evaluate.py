@@ -125,18 +125,19 @@ def _default_make_env():
     return envs.make
 
 
-def _init_worker(policy_dir: str, task: str, n_points: int, make_env, device: str, threads: int) -> None:
+def _init_worker(policy_dir: str, task: str, n_points: int, make_env, device: str, threads: int,
+                 overrides: dict | None) -> None:
     from incom.policies.base import Policy
     torch.set_num_threads(threads)
     _W["env"] = make_env(task, n_points=n_points)  # first: a plugin env factory may register policies
-    _W["policy"] = Policy.load(policy_dir, map_location=device)
+    _W["policy"] = Policy.load(policy_dir, map_location=device, overrides=overrides)
 
 
 def _worker_episode(seed: int, episode: int, opts: dict) -> dict:
     return run_episode(_W["policy"], _W["env"], seed, episode, **opts)
 
 
-def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int):
+def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int, overrides: dict | None):
     """Yield episode records, in one process (reusing one env) or ``workers`` spawned processes."""
     if workers <= 1:
         env = make_env(task, n_points=n_points)  # one env for all episodes: creating one costs seconds
@@ -151,7 +152,8 @@ def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers:
     threads = max(1, (os.cpu_count() or 1) // workers)
     # spawn: a forked SAPIEN/Vulkan context is not safe to reuse in the child.
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(str(policy_dir), task, n_points, make_env, str(policy.device), threads)) as ex:
+                             initargs=(str(policy_dir), task, n_points, make_env, str(policy.device), threads,
+                                       overrides)) as ex:
         futures = [ex.submit(_worker_episode, s, i, opts) for s, i in jobs]
         for f in as_completed(futures):
             yield f.result()
@@ -159,9 +161,11 @@ def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers:
 
 def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute: int | None = None,
              max_steps: int | None = None, temporal_ensemble: bool = False, video_dir: Path | None = None,
-             n_points: int | None = None, workers: int = 1, make_env=None, policy_dir: Path | None = None) -> dict:
+             n_points: int | None = None, workers: int = 1, make_env=None, policy_dir: Path | None = None,
+             overrides: dict | None = None) -> dict:
     """Run the protocol; returns the result dict (without ``command``/``run``). ``workers > 1`` needs
-    ``policy_dir`` (each process loads its own copy) and a picklable ``make_env``."""
+    ``policy_dir`` (each process loads its own copy, with ``overrides`` — the ones ``policy`` was loaded with)
+    and a picklable ``make_env``."""
     from tqdm import tqdm
     make_env = make_env or _default_make_env()
     execute = execute or policy.config.horizon
@@ -178,7 +182,7 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
     jobs = [(s, i) for s in seeds for i in range(episodes)]
     records = []
     bar = tqdm(total=len(jobs), desc=f"eval {task}", dynamic_ncols=True)
-    for rec in _episodes(jobs, policy.eval(), policy_dir, task, n_points, make_env, opts, workers):
+    for rec in _episodes(jobs, policy.eval(), policy_dir, task, n_points, make_env, opts, workers, overrides):
         records.append(rec)
         bar.update(1)
         bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.3f}")
@@ -189,6 +193,7 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
     return {"task": task, "policy": policy.name, "episodes_per_seed": episodes, "seeds": rates,
             "mean": float(values.mean()), "std": float(values.std()), "execute": execute,
             "max_steps": opts["max_steps"], "temporal_ensemble": temporal_ensemble, "workers": workers,
+            "overrides": overrides or {},
             "episodes": records, "wall_s": time.perf_counter() - t0}
 
 
@@ -219,19 +224,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heldout", nargs="+", help="demo folders the policy never trained on: also report the "
                    "held-out action MSE (incom.heldout)")
     p.add_argument("--heldout-samples", type=int, default=128)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="inference config override, e.g. flow_temperature=0 (repeatable)")
 
 
 def main(args: argparse.Namespace) -> int:
     from incom.checkpoint import latest_policy_dir
+    from incom.config import parse_overrides
     from incom.policies.base import Policy
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
     policy_dir = latest_policy_dir(args.run)
-    policy = Policy.load(policy_dir, map_location=args.device)
+    overrides = parse_overrides(args.set)
+    policy = Policy.load(policy_dir, map_location=args.device, overrides=overrides)
     result = evaluate(policy, args.task, seeds=args.seeds, episodes=args.episodes, execute=args.execute,
                       max_steps=args.max_steps, temporal_ensemble=args.temporal_ensemble,
                       video_dir=Path(args.video) if args.video else None, n_points=args.n_points,
-                      workers=args.workers, policy_dir=policy_dir)
+                      workers=args.workers, policy_dir=policy_dir, overrides=overrides)
     result.update(run=str(args.run), policy_dir=str(policy_dir), command=shlex.join(sys.argv))
     if args.heldout:
         from incom.data import make_dataset

@@ -3,7 +3,9 @@
 Every stage is the public CLI command a user would type (printed before it runs), so the quick start is also a
 worked example. Re-running resumes: collection and training pick up where they stopped.
 Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16) because a few
-thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps.
+thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps. Two more CPU-budget choices, both
+measured in benchmarks/results/quickstart.md: DART-style perturbed demos (``collect --perturb``: the demos show
+recoveries) and deterministic flow sampling (``flow_temperature=0``).
 """
 
 from __future__ import annotations
@@ -20,7 +22,9 @@ from incom.cli import main as cli
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
-    p.add_argument("--steps", type=int, default=1500, help="training steps")
+    p.add_argument("--steps", type=int, default=1200, help="training steps")
+    p.add_argument("--perturb", type=float, default=0.3, help="collect --perturb: DART base bursts (0 = clean demos)")
+    p.add_argument("--flow-temperature", type=float, default=0.0, help="initial-noise scale of the flow sampler")
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (one seed)")
     p.add_argument("--execute", type=int, default=4, help="actions run per Tp=8 chunk before re-planning")
@@ -42,10 +46,11 @@ def main(args) -> int:
     demos, run, result = out / "demos", out / "run", out / "eval" / f"{args.task}.json"
     timings: dict[str, float] = {}
     stage("collect", ["collect", "--task", args.task, "--episodes", str(args.demos), "--out", str(demos),
-                      "--workers", str(args.workers)], timings)
+                      "--workers", str(args.workers), "--perturb", str(args.perturb)], timings)
     train = ["train", "--data", str(demos), "--preset", "tiny", "--out", str(run), "--steps", str(args.steps),
              "--batch-size", str(args.batch_size), "--lr", "3e-4", "--warmup", "100",
-             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0"]
+             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0",
+             "--set", f"flow_temperature={args.flow_temperature}"]
     if (run / "checkpoints").exists():
         train.append("--resume")
     stage("train", train, timings)

@@ -22,6 +22,7 @@ from torch.utils.data import DataLoader, Sampler
 
 from incom.batch import batch_to
 from incom.checkpoint import latest_checkpoint, load_trainer_state, rng_state, save_checkpoint, set_rng_state
+from incom.config import parse_overrides
 
 PAPER_WARMUP = 1000
 # Settings that may change on --resume; every other one must match the run's train_config.json.
@@ -64,19 +65,6 @@ def build_scheduler(optimizer: torch.optim.Optimizer, steps: int, warmup: int = 
               file=sys.stderr)
         warmup = int(0.1 * steps)
     return get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=warmup, num_training_steps=steps)
-
-
-def _parse_overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--set expects key=value, got {item!r}")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw  # bare strings need no JSON quotes
-    return out
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -132,7 +120,7 @@ def _build_policy(args, ckpt: Path | None):
     from incom.policies.base import Policy
     if ckpt is not None:
         return Policy.load(ckpt / "policy")
-    return make_policy(args.policy, args.preset, **_parse_overrides(args.set))
+    return make_policy(args.policy, args.preset, **parse_overrides(args.set))
 
 
 def _match_dataset(policy, dataset, args, acc):
@@ -142,7 +130,7 @@ def _match_dataset(policy, dataset, args, acc):
     if action_dim is not None and action_dim != policy.config.action_dim:
         raise ValueError(f"the data has {action_dim}-D actions but layout {policy.config.layout!r} is "
                          f"{policy.config.action_dim}-D; pass --set layout=NAME (fetch, cobot_magic)")
-    overrides = _parse_overrides(args.set)
+    overrides = parse_overrides(args.set)
     if proprio_dim in (None, policy.config.proprio_dim) or "proprio_dim" in overrides:
         return policy
     acc.print(f"incom train: proprio_dim {policy.config.proprio_dim} -> {proprio_dim} (from the data)")

@@ -157,5 +157,21 @@ def test_collect_h5_roundtrip_and_resume(lite_env, tmp_path):
     assert json.loads((tmp_path / PROGRESS).read_text())["attempted"] == {"0": True}
 
 
+@pytest.mark.sim
+def test_perturbed_collection_labels_with_the_expert_and_keeps_what_ran(lite_env, tmp_path):
+    env = lite_env("place")
+    collect_demos("place", 1, tmp_path, seed=0, env=env.env, perturb=0.3, keep_all=True)
+    with h5py.File(tmp_path / "HabLitePlace-v0_seed000000.h5") as f:
+        g = f["traj_0"]
+        labels, ran = g["actions"][:], g["executed_actions"][:]
+        assert json.loads(g.attrs["incom_perturbation"]) == {"kind": "base_bursts", "scale": 0.3, "rate": 0.05,
+                                                             "length": 5}
+    diff = ran - labels
+    assert labels.shape == ran.shape and np.all(diff[:, :11] == 0)  # only the base is perturbed
+    assert np.any(diff[:, 11:] != 0) and np.all(np.abs(ran) <= 1)
+    with pytest.raises(ValueError, match="perturbation"):  # no mixing of clean and perturbed demos in one folder
+        collect_demos("place", 2, tmp_path, seed=0, env=env.env)
+
+
 def _read(node, t):
     return {k: _read(node[k], t) for k in node} if isinstance(node, h5py.Group) else node[t]

@@ -112,3 +112,16 @@ def test_real_env_one_short_episode(monkeypatch):
                    make_env=lambda task, **kw: env)
     ep = res["episodes"][0]
     assert ep["steps"] == len(ep["actions"]) <= 10 and res["seeds"]["0"] in (0.0, 1.0)
+
+
+def test_cli_set_overrides_inference_config_and_names_bad_keys(forward_policy, tmp_path):
+    forward_policy.save(tmp_path / "policy")
+    out = tmp_path / "r.json"
+    base = ["eval", "--run", str(tmp_path / "policy"), "--task", "fake_reach", "--episodes", "1", "--seeds", "0",
+            "--out", str(out)]
+    assert cli_main(base + ["--set", "sleep_s=0.5"]) == 0
+    assert json.loads(out.read_text())["overrides"] == {"sleep_s": 0.5}
+    with pytest.raises(ValueError, match="cannot override.*nope"):
+        cli_main(base + ["--set", "nope=1"])
+    with pytest.raises(ValueError, match="does not match the config"):  # an architecture change, not inference
+        cli_main(base + ["--set", "hidden=64"])

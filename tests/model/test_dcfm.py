@@ -111,3 +111,21 @@ def test_prepared_conditioning_gives_the_same_velocity():
     dec = decoder().eval()
     a, t, c, m = inputs()
     assert torch.allclose(dec(a, t, c, m), dec(a, t, c, m, ctx=dec.prepare(c, m)), atol=1e-6)
+
+
+def test_flow_temperature_scales_the_initial_noise():
+    torch.manual_seed(0)
+    net = decoder().eval()
+    c, m = torch.randn(B, 5, D), torch.ones(B, 5, dtype=torch.bool)
+    cold = FlowHead(net, FETCH, TP, steps=4, temperature=0.0)
+    from_zero = cold.sample(c, m, noise=torch.zeros(B, TP, 13))
+    for seed in (1, 2):  # deterministic: the generator no longer matters
+        assert torch.equal(cold.sample(c, m, generator=torch.Generator().manual_seed(seed)), from_zero)
+    warm = FlowHead(net, FETCH, TP, steps=4, temperature=1.0)
+    g = lambda s: torch.Generator().manual_seed(s)
+    assert not torch.allclose(warm.sample(c, m, generator=g(1)), warm.sample(c, m, generator=g(2)))
+    half = FlowHead(net, FETCH, TP, steps=4, temperature=0.5)
+    assert torch.allclose(half.sample(c, m, generator=g(1)), warm.sample(c, m, noise=0.5 * torch.randn(
+        B, TP, 13, generator=g(1))))
+    with pytest.raises(ValueError, match="temperature"):
+        FlowHead(net, FETCH, TP, temperature=-0.1)

@@ -5,6 +5,9 @@ gzip images, int16 depth), so an interrupted run never leaves a half-written fil
 under a temporary name and renamed when complete. ``.collect_progress.json`` records every attempted seed
 (kept or not); a rerun with the same arguments skips those seeds, so nothing is duplicated or lost.
 Seeds are tried in order from ``--seed``; the kept demos are the first N successful seeds, whatever ``--workers``.
+``--perturb S`` collects DART-style demos (``incom.envs.perturb``): executed actions carry base-velocity bursts, the
+recorded ``actions`` are the expert's, ``executed_actions`` what ran; the perturbation is stored in the h5 attrs
+and the progress file.
 """
 
 from __future__ import annotations
@@ -17,6 +20,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from incom.envs.perturb import BaseBursts
+
 PROGRESS = ".collect_progress.json"
 
 
@@ -24,8 +29,10 @@ def episode_name(gym_id: str, seed: int) -> str:
     return f"{gym_id}_seed{seed:06d}"
 
 
-def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool) -> bool:
+def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool, perturb: BaseBursts | None = None) -> bool:
     """Roll the expert out once on the raw ManiSkill env; write the episode if kept; return success."""
+    import h5py
+    import numpy as np
     from mani_skill.utils.wrappers.record import RecordEpisode
 
     from incom.envs.experts import Expert
@@ -37,9 +44,13 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool) -> bool:
     try:
         rec.reset(seed=seed)
         expert = Expert(rec.unwrapped)
-        success = False
+        if perturb is not None:
+            perturb.reset(seed)
+        success, clean, executed = False, [], []
         while True:
-            _, _, term, trunc, info = rec.step(expert.act())
+            clean.append(expert.act())
+            executed.append(perturb(clean[-1]) if perturb is not None and expert.recoverable() else clean[-1])
+            _, _, term, trunc, info = rec.step(executed[-1])
             success = bool(info["success"])
             if success or bool(term) or bool(trunc):
                 break
@@ -47,6 +58,11 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool) -> bool:
         rec.flush_trajectory(save=keep)
     finally:
         rec._h5_file.close()  # not rec.close(): that would close the shared env too
+    if keep and perturb is not None:  # the demo's label is the expert's action; what ran is kept beside it
+        with h5py.File(out / f"{tmp}.h5", "r+") as f:
+            f["traj_0/actions"][...] = np.asarray(clean, dtype=np.float32)
+            f["traj_0/executed_actions"] = np.asarray(executed, dtype=np.float32)
+            f["traj_0"].attrs["incom_perturbation"] = json.dumps(perturb.describe())
     for ext in (".h5", ".json"):
         src = out / f"{tmp}{ext}"
         if keep:
@@ -56,7 +72,7 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool) -> bool:
     return success
 
 
-def _load_progress(out: Path, gym_id: str) -> dict[int, bool]:
+def _load_progress(out: Path, gym_id: str, perturb: dict | None) -> dict[int, bool]:
     path = out / PROGRESS
     if not path.exists():
         return {}
@@ -66,27 +82,31 @@ def _load_progress(out: Path, gym_id: str) -> dict[int, bool]:
         raise ValueError(f"{path}: corrupt progress file ({e}); delete it to restart the collection") from None
     if data.get("env_id") not in (None, gym_id):
         raise ValueError(f"{path}: folder holds a {data['env_id']} collection, not {gym_id}; use another --out")
+    if data.get("perturbation") != perturb:
+        raise ValueError(f"{path}: folder was collected with perturbation {data.get('perturbation')}, "
+                         f"now {perturb}; use another --out")
     return {int(k): bool(v) for k, v in data.get("attempted", {}).items()}
 
 
-def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool]) -> None:
+def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: dict | None) -> None:
     tmp = out / f"{PROGRESS}.tmp"
-    tmp.write_text(json.dumps({"env_id": gym_id, "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
+    tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb,
+                               "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
     os.replace(tmp, out / PROGRESS)
 
 
 _WORKER = {}
 
 
-def _worker_init(task: str, out: str, keep_all: bool):
+def _worker_init(task: str, out: str, keep_all: bool, perturb: BaseBursts | None):
     from incom.envs import GYM_IDS, make_raw
 
-    _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all)
+    _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all, perturb=perturb)
 
 
 def _worker_run(seed: int) -> tuple[int, bool]:
     w = _WORKER
-    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"])
+    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"], w["perturb"])
 
 
 def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> bool:
@@ -102,8 +122,9 @@ def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> b
 
 
 def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
-                  keep_all: bool = False, env=None, max_attempts: int | None = None) -> dict:
-    """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env (1 worker)."""
+                  keep_all: bool = False, env=None, max_attempts: int | None = None, perturb: float = 0.0) -> dict:
+    """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env (1 worker).
+    ``perturb`` > 0: DART-style base bursts of that std (``incom.envs.perturb.BaseBursts``)."""
     from incom.envs import GYM_IDS, make_raw, resolve_task
 
     task = resolve_task(task)
@@ -113,7 +134,9 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".tmp_*"):  # leftovers of an interrupted episode: that seed is simply redone
         stale.unlink()
-    attempted = _load_progress(out, gym_id)
+    bursts = BaseBursts(perturb) if perturb else None
+    described = bursts.describe() if bursts else None
+    attempted = _load_progress(out, gym_id, described)
     max_attempts = max_attempts or 5 * episodes + 10
     kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)
     bar = tqdm(total=episodes, initial=min(kept(), episodes), desc=f"collect {task}", unit="demo")
@@ -121,7 +144,7 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
 
     def record(s: int, ok: bool):
         attempted[s] = ok
-        _save_progress(out, gym_id, attempted)
+        _save_progress(out, gym_id, attempted, described)
         bar.n = min(kept(), episodes)
         bar.set_postfix(tried=len(attempted), ok=sum(attempted.values()))
 
@@ -130,10 +153,10 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
         for s in todo:
             if not _needed(attempted, seed, episodes, keep_all):
                 break
-            record(s, run_episode(env, out, gym_id, s, keep_all))
+            record(s, run_episode(env, out, gym_id, s, keep_all, bursts))
     else:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                                 initargs=(task, str(out), keep_all)) as pool:
+                                 initargs=(task, str(out), keep_all, bursts)) as pool:
             running = set()
             while True:
                 while len(running) < workers and _needed(attempted, seed, episodes, keep_all):
@@ -147,12 +170,13 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
                 for f in done:
                     record(*f.result())
     bar.close()
-    _trim(out, gym_id, attempted, seed, episodes, keep_all)
+    _trim(out, gym_id, attempted, seed, episodes, keep_all, described)
     return {"kept": min(kept(), episodes), "attempted": len(attempted),
             "successes": sum(attempted.values()), "out": str(out)}
 
 
-def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> None:
+def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int, keep_all: bool,
+          perturb: dict | None) -> None:
     """Parallel workers may finish a few episodes past the N-th kept seed; drop those so the result is the
     same as a single-worker run."""
     kept = sorted(s for s in attempted if s >= start and (attempted[s] or keep_all))
@@ -160,7 +184,7 @@ def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int
         for ext in (".h5", ".json"):
             (out / f"{episode_name(gym_id, s)}{ext}").unlink(missing_ok=True)
         del attempted[s]
-    _save_progress(out, gym_id, attempted)
+    _save_progress(out, gym_id, attempted, perturb)
 
 
 def add_arguments(parser) -> None:
@@ -171,11 +195,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--seed", type=int, default=1000, help="first episode seed; seeds are tried in order")
     parser.add_argument("--workers", type=int, default=1, help="parallel processes (one simulator each)")
     parser.add_argument("--keep-all", action="store_true", help="also keep failed episodes")
+    parser.add_argument("--perturb", type=float, default=0.0, metavar="STD",
+                        help="DART-style demos: execute base-velocity bursts of this std (normalised units), "
+                             "record the expert's action (incom.envs.perturb); 0 = off")
 
 
 def main(args) -> int:
     stats = collect_demos(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                          keep_all=args.keep_all)
+                          keep_all=args.keep_all, perturb=args.perturb)
     print(f"kept {stats['kept']} demos ({stats['successes']} successes in {stats['attempted']} attempts) "
           f"in {stats['out']}")
     return 0 if stats["kept"] >= args.episodes else 1

@@ -119,6 +119,11 @@ class Expert:
     def base_near(self, r: float = 0.3) -> bool:
         return self.base_goal is not None and np.linalg.norm(self.base_goal[:2] - self.qpos()[:2]) < r
 
+    def recoverable(self) -> bool:
+        """Whether a base perturbation would be corrected in time: the base is P-controlled towards a goal more
+        than 10 cm away (not pushing with a fixed command, not in the slow last stretch of an arrival)."""
+        return self.base_cmd is None and self.base_goal is not None and not self.base_near(0.1)
+
     def action(self) -> np.ndarray:
         q = self.qpos()
         a = np.zeros(13)

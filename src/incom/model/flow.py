@@ -36,11 +36,17 @@ def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class FlowHead(nn.Module):
-    """Wraps a velocity network ``net(a_t, t, cond, cond_mask) -> v``: training loss and K-step Euler sampling."""
+    """Wraps a velocity network ``net(a_t, t, cond, cond_mask) -> v``: training loss and K-step Euler sampling.
 
-    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10):
+    ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate from
+    the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
+    """
+
+    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10, temperature: float = 1.0):
         super().__init__()
-        self.net, self.layout, self.horizon, self.steps = net, layout, horizon, steps
+        if temperature < 0:
+            raise ValueError(f"flow temperature must be >= 0, got {temperature}")
+        self.net, self.layout, self.horizon, self.steps, self.temperature = net, layout, horizon, steps, temperature
 
     def loss(self, cond, cond_mask, actions, action_mask=None, generator=None):
         B = actions.shape[0]
@@ -53,10 +59,11 @@ class FlowHead(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond, cond_mask, generator=None, noise=None):
-        """Euler from a0 ~ N(0, I) at t=0 to t=1; the conditioning is computed once by the caller."""
+        """Euler from a0 ~ N(0, temperature² I) at t=0 to t=1 (``noise`` is used as given); the conditioning is
+        computed once by the caller."""
         B = cond.shape[0]
-        a = noise if noise is not None else torch.randn(B, self.horizon, self.layout.dim, generator=generator,
-                                                        device=cond.device)
+        a = noise if noise is not None else self.temperature * torch.randn(
+            B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
         ctx = self.net.prepare(cond, cond_mask) if hasattr(self.net, "prepare") else None
         dt = 1.0 / self.steps
         for i in range(self.steps):

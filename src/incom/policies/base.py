@@ -15,7 +15,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 
 from incom.batch import Batch, validate_batch
-from incom.config import PolicyConfig, from_dict, to_dict
+from incom.config import PolicyConfig, from_dict, replace, to_dict
 from incom.normalize import Normalizer
 
 _REGISTRY: dict[str, type[Policy]] = {}
@@ -108,19 +108,32 @@ class Policy(nn.Module, ABC):
         return directory
 
     @classmethod
-    def load(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu") -> Policy:
-        """Load any registered policy saved by ``save``; raises ValueError on missing/corrupt files."""
+    def load(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu",
+             overrides: dict | None = None) -> Policy:
+        """Load any registered policy saved by ``save``; raises ValueError on missing/corrupt files.
+
+        ``overrides`` (dotted config keys) change inference settings, e.g. ``{"flow_temperature": 0}``; one that
+        changes the architecture fails the weight check below with the mismatching keys named."""
         directory = Path(directory)
         meta = read_policy_meta(directory)
         klass = policy_class(meta["policy"])
         if cls is not Policy and not issubclass(klass, cls):
             raise ValueError(f"{directory} holds a {meta['policy']!r} policy, not {cls.__name__}")
-        policy = klass(klass.prepare_loaded_config(from_dict(klass.config_class, meta["config"])))
+        config = klass.prepare_loaded_config(from_dict(klass.config_class, meta["config"]))
+        if overrides:
+            try:
+                config = replace(config, **overrides)
+            except TypeError as e:  # dataclasses.replace names the unknown field
+                raise ValueError(f"cannot override the {meta['policy']!r} config: {e}") from None
+        policy = klass(config)
         try:
             state = load_file(str(directory / WEIGHTS_FILE))
         except Exception as e:  # safetensors raises several types for truncated/corrupt files
             raise ValueError(f"cannot read weights {directory / WEIGHTS_FILE}: {e}") from e
-        missing, unexpected = policy.load_state_dict(state, strict=False)
+        try:
+            missing, unexpected = policy.load_state_dict(state, strict=False)
+        except RuntimeError as e:  # tensor shape mismatches
+            raise ValueError(f"{directory / WEIGHTS_FILE} does not match the config: {e}") from None
         if missing or unexpected:
             raise ValueError(f"{directory / WEIGHTS_FILE} does not match the config: "
                              f"missing {missing[:5]}, unexpected {unexpected[:5]}")

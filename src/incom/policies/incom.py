@@ -58,6 +58,9 @@ class InComConfig(PolicyConfig):
     stop_gradient: bool = True
     trend_token: bool = True
     flow_steps: int = 10
+    # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (the
+    # paper's sampling) by default; the CPU quick start uses 0 (benchmarks/results/quickstart.md).
+    flow_temperature: float = 1.0
     lambda_scale: float = 1.0
     lambda_align: float = 0.01
     lambda_ent: float = 0.1
@@ -117,7 +120,7 @@ class InComPolicy(Policy):
         else:
             net = DCFMDecoder(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, mode=c.decoder,
                               stop_gradient=c.stop_gradient, trend_token=c.trend_token)
-            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps)
+            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------

@@ -1,0 +1,48 @@
+"""DART-style perturbed demos (Laskey et al. 2017, "DART: Noise Injection for Robust Imitation Learning").
+
+While collecting, the env executes the expert's action plus occasional *bursts* of a constant base-velocity offset;
+the demo records the expert's own (clean) action for the state it is in. The demos then show how to recover from
+the drift a learned policy makes, which plain demos never visit (behaviour cloning's compounding error).
+Bursts on the base only: joint noise on the arm would keep the scripted expert's 0.02 rad arrival test from ever
+passing; and only while the expert can still correct in time (``Expert.recoverable``): with a 200-step limit and
+~150-step demos, bursts during the drawer push or the last centimetres of an arrival turned half the demos into
+time-outs (3 of 6 kept in a first try). A constant offset over a burst is used because white noise averages out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from incom.layout import FETCH
+
+
+@dataclass
+class BaseBursts:
+    scale: float  # std of a burst's offset, in normalised action units (base +-1 = +-1 m/s, +-pi rad/s)
+    rate: float = 0.05  # probability per step that a burst starts
+    length: int = 5  # steps per burst
+
+    def __post_init__(self):
+        if not (self.scale >= 0 and 0 <= self.rate <= 1 and self.length >= 1):
+            raise ValueError(f"perturbation needs scale >= 0, 0 <= rate <= 1, length >= 1; got {asdict(self)}")
+        self.reset(0)
+
+    def reset(self, seed: int) -> None:
+        self.rng, self.left, self.offset = np.random.default_rng(seed), 0, np.zeros(len(FETCH.base))
+
+    def __call__(self, action: np.ndarray) -> np.ndarray:
+        """The action to execute for the expert's ``action`` (which is what the demo records)."""
+        if self.scale == 0:
+            return action
+        if self.left == 0 and self.rng.random() < self.rate:
+            self.left, self.offset = self.length, self.rng.normal(0.0, self.scale, len(FETCH.base))
+        out = np.array(action, dtype=np.float64)
+        if self.left:
+            out[list(FETCH.base)] += self.offset
+            self.left -= 1
+        return np.clip(out, -1.0, 1.0)
+
+    def describe(self) -> dict:
+        return {"kind": "base_bursts", **asdict(self)}
