@@ -3,9 +3,9 @@
 Every stage is the public CLI command a user would type (printed before it runs), so the quick start is also a
 worked example. Re-running resumes: collection and training pick up where they stopped.
 Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16) because a few
-thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps. Two more CPU-budget choices, both
-measured in benchmarks/results/quickstart.md: DART-style perturbed demos (``collect --perturb``: the demos show
-recoveries) and deterministic flow sampling (``flow_temperature=0``).
+thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps. The policy samples with
+``flow_temperature=0`` (deterministic chunks): 20-35 % success against 0-30 % with the sampled noise on the same
+checkpoints (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off: it did worse at this budget.
 """
 
 from __future__ import annotations
@@ -23,10 +23,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--steps", type=int, default=1200, help="training steps")
-    p.add_argument("--perturb", type=float, default=0.3, help="collect --perturb: DART base bursts (0 = clean demos)")
+    p.add_argument("--perturb", type=float, default=0.0, help="collect --perturb: DART base bursts (0 = clean demos)")
     p.add_argument("--flow-temperature", type=float, default=0.0, help="initial-noise scale of the flow sampler")
     p.add_argument("--batch-size", type=int, default=16)
-    p.add_argument("--episodes", type=int, default=10, help="evaluation episodes (one seed)")
+    # 20, not 10: at a ~20 % success rate, 10 episodes would show 0 successes about one run in nine.
+    p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (one seed)")
     p.add_argument("--execute", type=int, default=4, help="actions run per Tp=8 chunk before re-planning")
     p.add_argument("--out", default="runs/quickstart")
     p.add_argument("--workers", type=int, default=2, help="simulator processes for collection and evaluation")
