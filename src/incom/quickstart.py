@@ -4,8 +4,8 @@ Every stage is the public CLI command a user would type (printed before it runs)
 worked example. Re-running resumes: collection and training pick up where they stopped.
 Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16) because a few
 thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps. The policy samples with
-``flow_temperature=0`` (deterministic chunks): 20-35 % success against 0-30 % with the sampled noise on the same
-checkpoints (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off: it did worse at this budget.
+``flow_temperature=0`` (deterministic chunks): 7 successes in 30 episodes against 3 with the sampled noise, same
+three checkpoints and scenes (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off: it did worse.
 """
 
 from __future__ import annotations

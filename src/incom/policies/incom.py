@@ -58,8 +58,8 @@ class InComConfig(PolicyConfig):
     stop_gradient: bool = True
     trend_token: bool = True
     flow_steps: int = 10
-    # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (the
-    # paper's sampling) by default; the CPU quick start uses 0 (benchmarks/results/quickstart.md).
+    # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (plain
+    # flow-matching sampling; the paper says nothing else) by default; the CPU quick start uses 0.
     flow_temperature: float = 1.0
     lambda_scale: float = 1.0
     lambda_align: float = 0.01
