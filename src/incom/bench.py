@@ -96,27 +96,28 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
     a = torch.randn(1, head.horizon, head.layout.dim, device=enc["cond"].device)
     t = torch.zeros(1, device=a.device)
     ctx = head.net.prepare(enc["cond"], enc["cond_mask"])  # once per chunk, as the sampler does
+    kw = {} if enc.get("glob") is None else {"glob": enc["glob"]}
 
     def reencode_chunk():
         x = a
         for i in range(head.steps):
             e = policy.encode(obs, policy._normalized(obs))
-            x = x + head.net(x, t + i / head.steps, e["cond"], e["cond_mask"]) / head.steps
+            x = x + head.net(x, t + i / head.steps, e["cond"], e["cond_mask"], **kw) / head.steps
         return x
 
     res = {
         "encode_ms": median_ms(lambda: policy.encode(obs, policy._normalized(obs)), repeats, warmup, sync),
-        "decode_step_ms": median_ms(lambda: head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx), repeats, warmup,
-                                    sync),
+        "decode_step_ms": median_ms(lambda: head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw), repeats,
+                                    warmup, sync),
         "reencode_chunk_ms": median_ms(reencode_chunk, max(5, repeats // 3), 1, sync),
         "flow_steps": head.steps,
     }
     if compile_:
-        eager = head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx)
+        eager = head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw)
         compiled = torch.compile(head.net)
-        got = compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx)
+        got = compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw)
         res["compile_max_abs_diff"] = float((got - eager).abs().max())
-        res["compiled_decode_step_ms"] = median_ms(lambda: compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx),
+        res["compiled_decode_step_ms"] = median_ms(lambda: compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw),
                                                    repeats, warmup, sync)
     return res
 

@@ -129,3 +129,24 @@ def test_flow_temperature_scales_the_initial_noise():
         B, TP, 13, generator=g(1))))
     with pytest.raises(ValueError, match="temperature"):
         FlowHead(net, FETCH, TP, temperature=-0.1)
+
+
+@pytest.mark.parametrize("mode", ["dcfm", "shared", "sequential"])
+def test_global_cond_reaches_every_mode_and_must_match_the_build(mode):
+    a, t, c, m = inputs()
+    g = torch.randn(B, D)
+    dec = decoder(mode=mode, global_cond=True).eval()
+    assert not torch.allclose(dec(a, t, c, m, glob=g), dec(a, t, c, m, glob=g + 1.0))
+    with pytest.raises(ValueError, match="global_cond"):
+        dec(a, t, c, m)
+    with pytest.raises(ValueError, match="global_cond"):
+        decoder(mode=mode)(a, t, c, m, glob=g)
+
+
+def test_flow_head_passes_glob_to_the_net():
+    a, t, c, m = inputs()
+    head = FlowHead(decoder(global_cond=True), FETCH, TP, steps=3, temperature=0.0)
+    g = torch.randn(B, D)
+    assert not torch.allclose(head.sample(c, m, glob=g), head.sample(c, m, glob=-g))
+    loss, _ = head.loss(c, m, a, glob=g, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(loss)

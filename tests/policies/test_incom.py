@@ -176,3 +176,17 @@ def test_learns_an_action_that_depends_on_points_and_history(decoder):
         err = (pred[..., idx] - target[..., idx]).abs().mean()
         baseline = (target[..., idx] - target[..., idx].mean(0, keepdim=True)).abs().mean()
         assert err < 0.5 * baseline, (idx, err.item(), baseline.item())
+
+
+@pytest.mark.parametrize("decoder", ["dcfm", "dense"])
+def test_global_cond_makes_the_chunk_depend_on_proprio_directly(decoder):
+    b = batch()
+    b.pop("actions")
+    policy = micro(global_cond=True, decoder=decoder, flow_temperature=0.0).eval()
+    enc = policy.encode(b, policy._normalized(b))
+    assert enc["glob"].shape == (2, 64)
+    moved = dict(b, proprio=b["proprio"] + 1.0)
+    assert not torch.allclose(policy.predict_action_chunk(b), policy.predict_action_chunk(moved))
+    loss, _ = micro(global_cond=True, decoder=decoder)(batch())
+    assert torch.isfinite(loss)
+    assert micro().encode(b, micro()._normalized(b))["glob"] is None

@@ -5,6 +5,8 @@ the branch, cross-attention to the conditioning c, then each branch's tokens cro
 Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for the ablations:
 ``shared`` (one decoder, one head), ``sequential`` (base first, arm conditioned on base's output),
 ``unidirectional`` (exchange base -> arm only); ``stop_gradient`` and ``trend_token`` switches.
+``global_cond``: a (B, D) vector (InCoM passes the proprio embedding) is added to the flow-time embedding of every
+token, as diffusion_policy's global_cond; the paper only says "conditioned on c", we also keep it as a token of c.
 """
 
 from __future__ import annotations
@@ -106,12 +108,13 @@ class DCFMDecoder(nn.Module):
     """Velocity network v_theta(a_t, t, c) -> (B, Tp, A), base and arm dims placed by the action layout."""
 
     def __init__(self, layout: ActionLayout, horizon: int, dim: int = 256, heads: int = 8, blocks: int = 4,
-                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True):
+                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True, global_cond: bool = False):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"decoder mode must be one of {MODES}, got {mode!r}")
         self.layout, self.mode, self.stop_gradient, self.dim = layout, mode, stop_gradient, dim
         self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
+        self.global_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim)) if global_cond else None
         if mode == "shared":
             self.shared = Branch(layout.dim, dim, heads, blocks, horizon, trend=False, exchange=False)
             return
@@ -127,9 +130,14 @@ class DCFMDecoder(nn.Module):
         kv = {id(b): [project_kv(blk.cross_attn, cond) for blk in b.blocks] for b in self.branches()}
         return {"cond": cond, "mask": cond_mask, "kv": kv}
 
-    def forward(self, a_t, t, cond, cond_mask, ctx: dict | None = None):
+    def forward(self, a_t, t, cond, cond_mask, ctx: dict | None = None, glob: torch.Tensor | None = None):
         ctx = ctx if ctx is not None else self.prepare(cond, cond_mask)
         temb = self.time_mlp(time_embedding(t, self.dim))
+        if (glob is None) != (self.global_mlp is None):
+            raise ValueError("DCFMDecoder: pass glob exactly when built with global_cond=True "
+                             f"(global_cond={self.global_mlp is not None}, glob given={glob is not None})")
+        if glob is not None:
+            temb = temb + self.global_mlp(glob)
         if self.mode == "shared":
             x = self.shared.start(a_t, temb)
             for blk, kv in zip(self.shared.blocks, ctx["kv"][id(self.shared)]):

@@ -38,6 +38,8 @@ def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 class FlowHead(nn.Module):
     """Wraps a velocity network ``net(a_t, t, cond, cond_mask) -> v``: training loss and K-step Euler sampling.
 
+    ``glob`` (B, D), when given, is passed to the net as ``glob=`` (DCFM's global conditioning vector).
+
     ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate from
     the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
     """
@@ -48,26 +50,33 @@ class FlowHead(nn.Module):
             raise ValueError(f"flow temperature must be >= 0, got {temperature}")
         self.net, self.layout, self.horizon, self.steps, self.temperature = net, layout, horizon, steps, temperature
 
-    def loss(self, cond, cond_mask, actions, action_mask=None, generator=None):
+    def loss(self, cond, cond_mask, actions, action_mask=None, generator=None, glob=None):
         B = actions.shape[0]
         a0 = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = torch.rand(B, generator=generator, device=actions.device)
         a_t, u = flow_path(a0, actions, t)
-        v = self.net(a_t, t, cond, cond_mask)
+        v = self.net(a_t, t, cond, cond_mask, **_glob_kw(glob))
         loss, parts = branch_mse(v, u, self.layout, action_mask)
         return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
 
     @torch.no_grad()
-    def sample(self, cond, cond_mask, generator=None, noise=None):
+    def sample(self, cond, cond_mask, generator=None, noise=None, glob=None):
         """Euler from a0 ~ N(0, temperature² I) at t=0 to t=1 (``noise`` is used as given); the conditioning is
         computed once by the caller."""
         B = cond.shape[0]
         a = noise if noise is not None else self.temperature * torch.randn(
             B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
-        ctx = self.net.prepare(cond, cond_mask) if hasattr(self.net, "prepare") else None
+        kw = _glob_kw(glob)
+        if hasattr(self.net, "prepare"):
+            kw["ctx"] = self.net.prepare(cond, cond_mask)
         dt = 1.0 / self.steps
         for i in range(self.steps):
             t = torch.full((B,), i * dt, device=cond.device)
-            v = self.net(a, t, cond, cond_mask, ctx=ctx) if ctx is not None else self.net(a, t, cond, cond_mask)
+            v = self.net(a, t, cond, cond_mask, **kw)
             a = a + dt * v
         return a
+
+
+def _glob_kw(glob: torch.Tensor | None) -> dict:
+    # Nets without global conditioning keep the plain (a_t, t, cond, cond_mask) signature.
+    return {} if glob is None else {"glob": glob}

@@ -57,6 +57,8 @@ class InComConfig(PolicyConfig):
     decoder_heads: int = 8
     stop_gradient: bool = True
     trend_token: bool = True
+    # The decoder also reads the proprio embedding as a global vector (DCFMDecoder docstring); False = token only.
+    global_cond: bool = False
     flow_steps: int = 10
     # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (plain
     # flow-matching sampling; the paper says nothing else) by default; the CPU quick start uses 0.
@@ -116,10 +118,10 @@ class InComPolicy(Policy):
         self.proprio_in = nn.Linear(c.proprio_dim, D)
         self.history_in = nn.Linear(c.action_dim, D) if c.history_tokens else None
         if c.decoder == "dense":
-            self.head = DenseHead(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks)
+            self.head = DenseHead(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, c.global_cond)
         else:
             net = DCFMDecoder(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, mode=c.decoder,
-                              stop_gradient=c.stop_gradient, trend_token=c.trend_token)
+                              stop_gradient=c.stop_gradient, trend_token=c.trend_token, global_cond=c.global_cond)
             self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature)
         self.last_scale_weights: torch.Tensor | None = None
 
@@ -167,14 +169,17 @@ class InComPolicy(Policy):
             # Scaled by 3·w_k so that uniform weights leave the features unchanged.
             tokens.append((level.feats + self.level_embed[k]) * (3 * w[:, k, None, None]))
             masks.append(level.mask)
-        extra = [self.proprio_in(norm["proprio"])[:, None], h[:, None]]
+        proprio = self.proprio_in(norm["proprio"])
+        extra = [proprio[:, None], h[:, None]]
         extra_mask = [torch.ones(h.shape[0], 2, dtype=torch.bool, device=h.device)]
         if self.history_in is not None:
             extra.append(self.history_in(norm["action_history"]))
             extra_mask.append(norm["history_mask"])
         cond = torch.cat(tokens + extra, dim=1)
         cond_mask = torch.cat(masks + extra_mask, dim=1)
-        return {"cond": cond, "cond_mask": cond_mask, "w": w, "logits": logits, "align": align, "attn": attn}
+        glob = proprio if self.config.global_cond else None
+        return {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
+                "attn": attn}
 
     def _level_weights(self, logits: torch.Tensor) -> torch.Tensor:
         mode = self.config.scale_weights
@@ -191,7 +196,8 @@ class InComPolicy(Policy):
         norm = self._normalized(batch)
         enc = self.encode(batch, norm)
         target = self.normalizer.normalize_action(batch["actions"].float())
-        flow, logs = self.head.loss(enc["cond"], enc["cond_mask"], target, batch.get("action_mask"), generator)
+        flow, logs = self.head.loss(enc["cond"], enc["cond_mask"], target, batch.get("action_mask"), generator,
+                                    glob=enc["glob"])
         total = flow
         logs["loss/flow"] = flow.detach()
         if c.scale_weights == "intent":
@@ -214,5 +220,5 @@ class InComPolicy(Policy):
         self.validate(obs)
         enc = self.encode(obs, self._normalized(obs))
         self.last_scale_weights = enc["w"].detach()
-        actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise)
+        actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise, glob=enc["glob"])
         return self.normalizer.unnormalize_action(actions.clamp(-1, 1))
