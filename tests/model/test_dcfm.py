@@ -144,7 +144,7 @@ def test_global_cond_reaches_every_mode_and_must_match_the_build(mode):
 
 
 def test_flow_head_passes_glob_to_the_net():
-    a, t, c, m = inputs()
+    a, _, c, m = inputs()
     head = FlowHead(decoder(global_cond=True), FETCH, TP, steps=3, temperature=0.0)
     g = torch.randn(B, D)
     assert not torch.allclose(head.sample(c, m, glob=g), head.sample(c, m, glob=-g))
