@@ -150,3 +150,28 @@ def test_flow_head_passes_glob_to_the_net():
     assert not torch.allclose(head.sample(c, m, glob=g), head.sample(c, m, glob=-g))
     loss, _ = head.loss(c, m, a, glob=g, generator=torch.Generator().manual_seed(0))
     assert torch.isfinite(loss)
+
+
+class CleanChunk(torch.nn.Module):
+    """A sample-predicting net that always knows the answer: the sampler must land on it from any start."""
+
+    def __init__(self, target):
+        super().__init__()
+        self.target = target
+
+    def forward(self, a_t, t, cond, cond_mask):
+        return self.target.expand_as(a_t)
+
+
+def test_sample_prediction_integrates_to_the_predicted_chunk_and_regresses_it():
+    target = torch.randn(1, TP, 13)
+    head = FlowHead(CleanChunk(target), FETCH, TP, steps=10, prediction="sample")
+    _, _, c, m = inputs()
+    out = head.sample(c, m, generator=torch.Generator().manual_seed(0))
+    assert torch.allclose(out, target.expand(B, -1, -1), atol=1e-5)
+    loss, _ = head.loss(c, m, target.expand(B, -1, -1).clone())
+    assert loss.item() < 1e-10  # the loss is on the chunk itself, not the velocity
+    loss_v, _ = FlowHead(CleanChunk(target), FETCH, TP, prediction="velocity").loss(c, m, target.expand(B, -1, -1))
+    assert loss_v.item() > 0.1
+    with pytest.raises(ValueError, match="prediction"):
+        FlowHead(CleanChunk(target), FETCH, TP, prediction="epsilon")

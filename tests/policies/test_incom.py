@@ -190,3 +190,14 @@ def test_global_cond_makes_the_chunk_depend_on_proprio_directly(decoder):
     loss, _ = micro(global_cond=True, decoder=decoder)(batch())
     assert torch.isfinite(loss)
     assert micro().encode(b, micro()._normalized(b))["glob"] is None
+
+
+def test_sample_prediction_trains_and_predicts_and_bad_names_are_errors():
+    loss, logs = micro(flow_prediction="sample")(batch())
+    assert torch.isfinite(loss) and "loss/flow_base" in logs
+    b = batch()
+    b.pop("actions")
+    out = micro(flow_prediction="sample").eval().predict_action_chunk(b)
+    assert out.shape == (2, 8, 13) and torch.isfinite(out).all()
+    with pytest.raises(ValueError, match="prediction"):
+        micro(flow_prediction="noise")

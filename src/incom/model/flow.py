@@ -9,6 +9,8 @@ from torch import nn
 
 from incom.layout import ActionLayout
 
+PREDICTIONS = ("velocity", "sample")
+
 
 def flow_path(a0: torch.Tensor, a1: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """a_t = (1 - t) a0 + t a1 and the constant target velocity u = a1 - a0; t is (B,)."""
@@ -39,24 +41,31 @@ class FlowHead(nn.Module):
     """Wraps a velocity network ``net(a_t, t, cond, cond_mask) -> v``: training loss and K-step Euler sampling.
 
     ``glob`` (B, D), when given, is passed to the net as ``glob=`` (DCFM's global conditioning vector).
+    ``prediction``: what the net outputs. ``velocity`` (paper Eq. 7): v, trained against u = a1 - a0. ``sample``:
+    the clean chunk a1 (x-prediction), trained by MSE to a1; the sampler turns it into v = (a1_hat - a_t) / (1 - t).
+    Same path and sampler, the loss re-weighted by (1 - t)^2: the mean is learnt at regression speed.
 
     ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate from
     the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
     """
 
-    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10, temperature: float = 1.0):
+    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10, temperature: float = 1.0,
+                 prediction: str = "velocity"):
         super().__init__()
         if temperature < 0:
             raise ValueError(f"flow temperature must be >= 0, got {temperature}")
+        if prediction not in PREDICTIONS:
+            raise ValueError(f"flow prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.net, self.layout, self.horizon, self.steps, self.temperature = net, layout, horizon, steps, temperature
+        self.prediction = prediction
 
     def loss(self, cond, cond_mask, actions, action_mask=None, generator=None, glob=None):
         B = actions.shape[0]
         a0 = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = torch.rand(B, generator=generator, device=actions.device)
         a_t, u = flow_path(a0, actions, t)
-        v = self.net(a_t, t, cond, cond_mask, **_glob_kw(glob))
-        loss, parts = branch_mse(v, u, self.layout, action_mask)
+        out = self.net(a_t, t, cond, cond_mask, **_glob_kw(glob))
+        loss, parts = branch_mse(out, u if self.prediction == "velocity" else actions, self.layout, action_mask)
         return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
 
     @torch.no_grad()
@@ -72,7 +81,8 @@ class FlowHead(nn.Module):
         dt = 1.0 / self.steps
         for i in range(self.steps):
             t = torch.full((B,), i * dt, device=cond.device)
-            v = self.net(a, t, cond, cond_mask, **kw)
+            out = self.net(a, t, cond, cond_mask, **kw)
+            v = out if self.prediction == "velocity" else (out - a) / (1 - i * dt)  # t < 1 at every Euler step
             a = a + dt * v
         return a
 

@@ -63,6 +63,8 @@ class InComConfig(PolicyConfig):
     # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (plain
     # flow-matching sampling; the paper says nothing else) by default; the CPU quick start uses 0.
     flow_temperature: float = 1.0
+    # What DCFM outputs: the paper's velocity, or the clean chunk (x-prediction; FlowHead docstring).
+    flow_prediction: str = "velocity"
     lambda_scale: float = 1.0
     lambda_align: float = 0.01
     lambda_ent: float = 0.1
@@ -122,7 +124,7 @@ class InComPolicy(Policy):
         else:
             net = DCFMDecoder(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, mode=c.decoder,
                               stop_gradient=c.stop_gradient, trend_token=c.trend_token, global_cond=c.global_cond)
-            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature)
+            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature, c.flow_prediction)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
