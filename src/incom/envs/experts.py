@@ -1,7 +1,7 @@
 """Scripted experts for the HAB-lite tasks: privileged state in, the policy's 13-D normalised action out.
 
-Each expert drives the base to a pre-manipulation pose with a polar pose controller on the virtual base joints, then
-moves the arm along IK waypoints (SAPIEN's pinocchio model) and emits ``pd_joint_delta_pos`` actions in [-1, 1]
+Each expert drives the base to a pre-manipulation pose with a P-controller on the virtual base joints, then moves
+the arm along IK waypoints (SAPIEN's pinocchio model) and emits ``pd_joint_delta_pos`` actions in [-1, 1]
 (arm/body: +-1 = +-0.1 rad per step; gripper absolute; base +-1 m/s, +-pi rad/s).
 """
 
@@ -18,8 +18,6 @@ OPEN, CLOSE = 1.0, -1.0
 # Continuous (unlimited) arm joints, which IK may return wrapped by 2 pi: upperarm, forearm and wrist roll.
 CONTINUOUS = (2, 4, 6)
 READY_ARM = np.array([0.0, 0.0, 0.0, 1.2, 0.0, 0.4, 0.0])  # elbow bent, gripper forward: an IK seed
-# Polar pose-controller gains (Siegwart's example values; stable for k_rho > 0, k_beta < 0, k_alpha > k_rho).
-K_RHO, K_ALPHA, K_BETA = 3.0, 8.0, -1.5
 IK_SEEDS = [np.array([p, l, r, 1.5, 0.0, w, 0.0]) for p in (0.8, 0.3) for l in (-0.3, 0.4) for r in (-1.0, 1.0)
             for w in (1.0, -0.5)]
 
@@ -51,7 +49,8 @@ class Expert:
         self.gripper = CLOSE if env.subtask in ("place", "close") else OPEN
         self.arm_goal = REST_ARM.copy()
         self.base_goal = None
-        self.base_cmd = None  # a fixed base command (drawer pull/push) instead of the pose controller
+        self._on_final = False  # base is on the last straight stretch to base_goal
+        self.base_cmd = None  # a fixed base command (drawer pull/push) instead of the P-controller
 
     # ------------------------------------------------------------------ low level
     def qpos(self) -> np.ndarray:
@@ -90,36 +89,38 @@ class Expert:
         return out
 
     def base_action(self) -> tuple[np.ndarray, bool]:
-        """Polar-coordinate pose controller towards ``base_goal`` = (x, y, yaw) (Siegwart et al., "Introduction to
-        Autonomous Mobile Robots", §3.6): v = k_rho rho cos(alpha), w = k_alpha alpha + k_beta beta.
+        """P-control towards ``base_goal`` = (x, y, yaw) via a point 0.3 m before it on the final heading,
+        so the last stretch is a straight line (the base is non-holonomic) with lateral steering.
 
-        A smooth static feedback of the base pose (no phases, no hidden state), so the demos are a function a
-        policy can imitate and the same law recovers from any pose it is pushed to; cos(alpha) slows the base while
-        it faces away, which keeps the saturated base from circling round the goal.
         Returns the 2-D base action and whether the base has arrived (1.5 cm along, 5 cm across, 0.04 rad).
         """
         if self.base_goal is None:
             return np.zeros(2), True
         q = self.qpos()
-        d = self.base_goal[:2] - q[:2]
-        rho, yaw_err = float(np.linalg.norm(d)), wrap(self.base_goal[2] - q[2])
-        forward = float(d @ [np.cos(q[2]), np.sin(q[2])])  # signed distance along the heading
-        if rho < 0.02:  # on the goal point the bearing is undefined: creep out the along error, face the goal yaw
-            v, w = 2.0 * forward, 4.0 * yaw_err
+        gx, gy, gyaw = self.base_goal
+        fwd_g = np.array([np.cos(gyaw), np.sin(gyaw)])
+        pre = np.array([gx, gy]) - 0.3 * fwd_g
+        if not self._on_final and np.linalg.norm(pre - q[:2]) < 0.06:
+            self._on_final = True
+        d = (np.array([gx, gy]) if self._on_final else pre) - q[:2]
+        if self._on_final:
+            lateral, along = float(d @ [-fwd_g[1], fwd_g[0]]), float(d @ fwd_g)
+            # steer out lateral error while still travelling; face the goal yaw for the last few cm
+            yaw_des = gyaw + np.clip(3.0 * lateral, -0.4, 0.4) * min(1.0, abs(along) / 0.1)
         else:
-            bearing = np.arctan2(d[1], d[0])
-            alpha, beta = wrap(bearing - q[2]), wrap(self.base_goal[2] - bearing)
-            v = min(K_RHO * rho, 0.8) * max(0.0, np.cos(alpha))
-            w = K_ALPHA * alpha + K_BETA * beta
-        v, w = float(np.clip(v, -0.8, 0.8)), float(np.clip(w, -2.5, 2.5)) / np.pi
-        arrived = rho < 0.05 and abs(forward) < 0.015 and abs(yaw_err) < 0.04
-        return np.array([v, w]), bool(arrived)
+            yaw_des = np.arctan2(d[1], d[0])
+        yaw_err = wrap(yaw_des - q[2])
+        forward = float(d @ [np.cos(q[2]), np.sin(q[2])])  # signed distance along the heading
+        v = np.clip(2.0 * forward, -0.8, 0.8) * max(0.0, np.cos(yaw_err)) ** 4
+        w = np.clip(4.0 * yaw_err, -2.5, 2.5) / np.pi
+        arrived = self._on_final and np.linalg.norm(d) < 0.05 and abs(forward) < 0.015
+        return np.array([v, w]), bool(arrived and abs(wrap(gyaw - q[2])) < 0.04)
 
     def base_near(self, r: float = 0.3) -> bool:
         return self.base_goal is not None and np.linalg.norm(self.base_goal[:2] - self.qpos()[:2]) < r
 
     def recoverable(self) -> bool:
-        """Whether a base perturbation would be corrected in time: the base is pose-controlled towards a goal more
+        """Whether a base perturbation would be corrected in time: the base is P-controlled towards a goal more
         than 10 cm away (not pushing with a fixed command, not in the slow last stretch of an arrival)."""
         return self.base_cmd is None and self.base_goal is not None and not self.base_near(0.1)
 
@@ -176,6 +177,7 @@ class Expert:
                     return False
                 if wait_base:  # hold the base where it is; IK below then plans from its true pose
                     self.base_goal = self.qpos()[:3].copy()
+                    self._on_final = True
                 self.plan = make()
             return self.follow()
         return run
