@@ -18,6 +18,7 @@ import time
 import torch
 
 from incom.batch import batch_to
+from incom.model.flow import glob_kwargs
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -96,7 +97,7 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
     a = torch.randn(1, head.horizon, head.layout.dim, device=enc["cond"].device)
     t = torch.zeros(1, device=a.device)
     ctx = head.net.prepare(enc["cond"], enc["cond_mask"])  # once per chunk, as the sampler does
-    kw = {} if enc.get("glob") is None else {"glob": enc["glob"]}
+    kw = glob_kwargs(enc.get("glob"))
 
     def reencode_chunk():
         x = a

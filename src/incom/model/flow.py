@@ -38,7 +38,7 @@ def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class FlowHead(nn.Module):
-    """Wraps a velocity network ``net(a_t, t, cond, cond_mask) -> v``: training loss and K-step Euler sampling.
+    """Wraps a network ``net(a_t, t, cond, cond_mask)`` (velocity or clean chunk): loss and K-step Euler sampling.
 
     ``glob`` (B, D), when given, is passed to the net as ``glob=`` (DCFM's global conditioning vector).
     ``prediction``: what the net outputs. ``velocity`` (paper Eq. 7): v, trained against u = a1 - a0. ``sample``:
@@ -64,7 +64,7 @@ class FlowHead(nn.Module):
         a0 = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = torch.rand(B, generator=generator, device=actions.device)
         a_t, u = flow_path(a0, actions, t)
-        out = self.net(a_t, t, cond, cond_mask, **_glob_kw(glob))
+        out = self.net(a_t, t, cond, cond_mask, **glob_kwargs(glob))
         loss, parts = branch_mse(out, u if self.prediction == "velocity" else actions, self.layout, action_mask)
         return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
 
@@ -75,7 +75,7 @@ class FlowHead(nn.Module):
         B = cond.shape[0]
         a = noise if noise is not None else self.temperature * torch.randn(
             B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
-        kw = _glob_kw(glob)
+        kw = glob_kwargs(glob)
         if hasattr(self.net, "prepare"):
             kw["ctx"] = self.net.prepare(cond, cond_mask)
         dt = 1.0 / self.steps
@@ -87,6 +87,6 @@ class FlowHead(nn.Module):
         return a
 
 
-def _glob_kw(glob: torch.Tensor | None) -> dict:
+def glob_kwargs(glob: torch.Tensor | None) -> dict:
     # Nets without global conditioning keep the plain (a_t, t, cond, cond_mask) signature.
     return {} if glob is None else {"glob": glob}

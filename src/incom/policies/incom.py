@@ -16,7 +16,7 @@ from incom.config import PolicyConfig, replace
 from incom.model.darm import DARM, DARMConfig
 from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
-from incom.model.flow import FlowHead
+from incom.model.flow import PREDICTIONS, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
 from incom.model.points import SparsePointEncoder
 from incom.model.posenc import PositionEncoder
@@ -71,7 +71,8 @@ class InComConfig(PolicyConfig):
 
     def __post_init__(self):
         for name, value, allowed in (("scale_weights", self.scale_weights, SCALE_WEIGHTS),
-                                     ("fusion", self.fusion, FUSIONS), ("decoder", self.decoder, DECODERS)):
+                                     ("fusion", self.fusion, FUSIONS), ("decoder", self.decoder, DECODERS),
+                                     ("flow_prediction", self.flow_prediction, PREDICTIONS)):
             if value not in allowed:
                 raise ValueError(f"InComConfig.{name} must be one of {allowed}, got {value!r}")
 
