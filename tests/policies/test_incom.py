@@ -201,3 +201,36 @@ def test_sample_prediction_trains_and_predicts_and_bad_names_are_errors():
     assert out.shape == (2, 8, 13) and torch.isfinite(out).all()
     with pytest.raises(ValueError, match="prediction"):
         micro(flow_prediction="noise")
+
+
+def test_without_intent_token_the_history_reaches_the_decoder_only_through_the_scale_weights():
+    b = batch()
+    b.pop("actions")
+    kept, dropped = micro(), micro(intent_token=False)
+    n_kept = kept.encode(b, kept._normalized(b))["cond"].shape[1]
+    assert dropped.encode(b, dropped._normalized(b))["cond"].shape[1] == n_kept - 1
+    # With fixed weights nothing else carries the history, so the chunk cannot depend on it.
+    policy = micro(intent_token=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
+    other = dict(b, action_history=b["action_history"].flip(1) * -1)
+    assert torch.equal(policy.predict_action_chunk(b), policy.predict_action_chunk(other))
+    with_token = micro(scale_weights="fixed_uniform", flow_temperature=0.0).eval()
+    assert not torch.allclose(with_token.predict_action_chunk(b), with_token.predict_action_chunk(other))
+
+
+def test_proprio_dims_select_what_the_policy_reads(tmp_path):
+    b = batch()
+    b.pop("actions")
+    keep = list(range(15)) + list(range(30, 37))  # Fetch: qpos and tcp pose, not qvel (15..29)
+    policy = micro(proprio_dims=keep, flow_temperature=0.0).eval()
+    assert policy.config.proprio_dims == tuple(keep) and policy.proprio_in.in_features == len(keep)
+    velocity, position = b["proprio"].clone(), b["proprio"].clone()
+    velocity[:, 15:30] += 5.0
+    position[:, 0] += 5.0
+    out = policy.predict_action_chunk(b)
+    assert torch.equal(out, policy.predict_action_chunk(dict(b, proprio=velocity)))
+    assert not torch.allclose(out, policy.predict_action_chunk(dict(b, proprio=position)))
+    loaded = type(policy).load(policy.save(tmp_path / "p")).eval()
+    assert loaded.config.proprio_dims == tuple(keep) and torch.equal(out, loaded.predict_action_chunk(b))
+    for bad in ([0, 37], [], [3, 3]):
+        with pytest.raises(ValueError, match="proprio_dims"):
+            micro(proprio_dims=bad)

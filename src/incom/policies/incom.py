@@ -51,6 +51,11 @@ class InComConfig(PolicyConfig):
     history_layers: int = 2
     history_heads: int = 4
     history_tokens: bool = False  # also put the raw action-history tokens into c ("w/o intent modulation")
+    # h_t is also a token of c (the paper's c = psi(O_t, a_{t-H:t-1})); False = the history reaches the decoder
+    # only through the scale weights, which keeps a policy from copying its last action (causal confusion).
+    intent_token: bool = True
+    # Which proprio entries the policy reads (None = all); e.g. qpos + tcp pose without the joint velocities.
+    proprio_dims: tuple[int, ...] | None = None
     kinematic_alpha: float = 1.0  # Eq. 2's balancing coefficient (value not given in the paper)
     decoder: str = "dcfm"
     decoder_blocks: int = 4
@@ -75,6 +80,12 @@ class InComConfig(PolicyConfig):
                                      ("flow_prediction", self.flow_prediction, PREDICTIONS)):
             if value not in allowed:
                 raise ValueError(f"InComConfig.{name} must be one of {allowed}, got {value!r}")
+        if self.proprio_dims is not None:
+            self.proprio_dims = tuple(self.proprio_dims)  # JSON gives a list
+            bad = [i for i in self.proprio_dims if not 0 <= i < self.proprio_dim]
+            if bad or not self.proprio_dims or len(set(self.proprio_dims)) != len(self.proprio_dims):
+                raise ValueError(f"InComConfig.proprio_dims must be distinct indices in [0, {self.proprio_dim}), "
+                                 f"got {self.proprio_dims}")
 
 
 PRESETS = {
@@ -118,7 +129,7 @@ class InComPolicy(Policy):
                        else QFormerFusion(D, pos, num_queries=c.qformer_queries))
         self.idppm = IDPPM(c.action_dim, c.vision.hidden_size, D, c.history_layers, c.history_heads, c.history)
         self.level_embed = nn.Parameter(torch.randn(3, D) * 0.02)
-        self.proprio_in = nn.Linear(c.proprio_dim, D)
+        self.proprio_in = nn.Linear(c.proprio_dim if c.proprio_dims is None else len(c.proprio_dims), D)
         self.history_in = nn.Linear(c.action_dim, D) if c.history_tokens else None
         if c.decoder == "dense":
             self.head = DenseHead(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, c.global_cond)
@@ -172,9 +183,10 @@ class InComPolicy(Policy):
             # Scaled by 3·w_k so that uniform weights leave the features unchanged.
             tokens.append((level.feats + self.level_embed[k]) * (3 * w[:, k, None, None]))
             masks.append(level.mask)
-        proprio = self.proprio_in(norm["proprio"])
-        extra = [proprio[:, None], h[:, None]]
-        extra_mask = [torch.ones(h.shape[0], 2, dtype=torch.bool, device=h.device)]
+        dims = self.config.proprio_dims
+        proprio = self.proprio_in(norm["proprio"] if dims is None else norm["proprio"][:, list(dims)])
+        extra = [proprio[:, None], h[:, None]] if self.config.intent_token else [proprio[:, None]]
+        extra_mask = [torch.ones(h.shape[0], len(extra), dtype=torch.bool, device=h.device)]
         if self.history_in is not None:
             extra.append(self.history_in(norm["action_history"]))
             extra_mask.append(norm["history_mask"])
