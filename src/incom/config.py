@@ -35,6 +35,12 @@ class PolicyConfig:
                          proprio_dim=self.proprio_dim, cameras=tuple(self.cameras))
 
 
+def point_count(config, default: int = 1024) -> int:
+    """Points per cloud a policy reads: ``points.n_points`` (InCoM), else ``n_points``, else ``default``."""
+    nested = getattr(getattr(config, "points", None), "n_points", None)
+    return int(nested or getattr(config, "n_points", default))
+
+
 def to_dict(cfg) -> dict:
     return dataclasses.asdict(cfg)
 
@@ -86,4 +92,4 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
-__all__ = ["PolicyConfig", "field", "from_dict", "parse_overrides", "replace", "to_dict"]
+__all__ = ["PolicyConfig", "field", "from_dict", "parse_overrides", "point_count", "replace", "to_dict"]

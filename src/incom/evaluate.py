@@ -21,10 +21,10 @@ import numpy as np
 import torch
 
 from incom.batch import OBS_KEYS
+from incom.config import point_count
 from incom.history import ActionHistory
 
 SEED_STRIDE = 100_000
-DEFAULT_POINTS = 1024
 _W: dict = {}  # per-worker-process policy + env, set by _init_worker
 
 
@@ -112,12 +112,6 @@ def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:
     return path
 
 
-def policy_points(config) -> int:
-    """The point count the policy was trained with (``points.n_points`` or ``n_points``), else 1024."""
-    nested = getattr(getattr(config, "points", None), "n_points", None)
-    return int(nested or getattr(config, "n_points", DEFAULT_POINTS))
-
-
 def _default_make_env():
     from incom import envs
     if not hasattr(envs, "make"):
@@ -175,7 +169,7 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
         raise ValueError(f"--temporal-ensemble: policy {policy.name!r} has no select_action")
     if workers > 1 and policy_dir is None:
         raise ValueError("workers > 1 needs policy_dir")
-    n_points = n_points or policy_points(policy.config)
+    n_points = n_points or point_count(policy.config)
     t0 = time.perf_counter()
     opts = {"execute": execute, "max_steps": max_steps, "temporal_ensemble": temporal_ensemble,
             "video_dir": video_dir, "task": task}

@@ -148,6 +148,8 @@ def test_folders_success_only_and_make_dataset(make_h5, tmp_path):
     ds = make_dataset(tmp_path, PolicyConfig(history=2, horizon=3))
     assert isinstance(ds, ManiSkillH5Dataset) and ds[0]["actions"].shape == (3, 13)
     assert ds[0]["action_history"].shape == (2, 13) and ds[0]["point_cloud"].shape == (1024, 3)
+    from incom.policies.incom import InComConfig, PointsConfig  # the count nests in InCoM's config
+    assert make_dataset(tmp_path, InComConfig(points=PointsConfig(n_points=300)))[0]["point_cloud"].shape == (300, 3)
     (tmp_path / "lr" / "meta").mkdir(parents=True)
     (tmp_path / "lr" / "meta" / "info.json").write_text("{}")
     with pytest.raises(ValueError, match="cannot mix"):

@@ -24,6 +24,7 @@ import torch
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from incom.config import point_count
 from incom.history import ActionHistory
 from incom.policies.base import Policy
 from incom.serve.obs import build_batch
@@ -62,7 +63,7 @@ class PolicyServer:
         self.spec = policy.config.batch_spec()
         cfg = policy.config
         self.image_size = int(_config_value(cfg, ("image_size", "vision.image_size", "img_size"), DEFAULT_IMAGE_SIZE))
-        self.n_points = int(_config_value(cfg, ("n_points", "num_points", "points.n_points"), DEFAULT_POINTS))
+        self.n_points = point_count(cfg, DEFAULT_POINTS)
         self._lock = threading.Lock()  # one model: inference calls are serialised
         # One worker thread: torch ops from one thread use one OpenMP team (each calling thread gets its own).
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="incom-infer")
