@@ -4,12 +4,14 @@
   teacher  teacher-forced along a demo: the policy's first base action (v, w) against the expert's, every 6 steps
   heldout  held-out action MSE (incom.heldout) on a demo folder
   rollouts closed-loop episodes on given env seeds (e.g. the policy's own demo seeds), success and base summary
+  ood      closed loop on one env seed: at each re-plan, the largest |normalised proprio| and the head/torso actions
 
 Commands used (1 thread each):
   python benchmarks/diagnose.py replay --demo /work/exp/demos/close/HabLiteClose-v0_seed001000.h5
   python benchmarks/diagnose.py teacher --policy RUN/checkpoints/step_0001500/policy --demo <same h5>
   python benchmarks/diagnose.py heldout --policy <policy dir> --data /work/exp/tables/demos/close_heldout
   python benchmarks/diagnose.py rollouts --policy <policy dir> --env-seeds 1000 1001 1002 1003 1004 1005
+  python benchmarks/diagnose.py ood --policy <policy dir> --env-seed 1 --steps 24   (session 5)
 """
 
 from __future__ import annotations
@@ -85,6 +87,28 @@ def rollouts(args) -> None:
     print(f"success {wins}/{len(args.env_seeds)}")
 
 
+def ood(args) -> None:
+    from incom import envs
+    from incom.evaluate import obs_to_batch
+    from incom.history import ActionHistory
+    policy = Policy.load(args.policy, overrides=args.overrides).eval()
+    env = envs.make(args.task, n_points=1024)
+    obs, _ = env.reset(seed=args.env_seed)
+    history, queue = ActionHistory(policy.config.history, policy.config.action_dim), []
+    names = policy.layout.names
+    print("step  max|z| (proprio dim, raw value)  first action of the chunk: " + " ".join(names[7:]))
+    for step in range(args.steps):
+        batch = obs_to_batch(obs, history, "cpu")
+        if not queue:
+            z = policy.normalizer.normalize_proprio(batch["proprio"].float())[0]
+            chunk = policy.predict_action_chunk(batch)[0].numpy()
+            queue, i = list(chunk[:args.execute]), int(z.abs().argmax())
+            print(f"{step:4d}  {z[i].abs():8.1f} ({i:2d}, {batch['proprio'][0, i]:.4f})  {np.round(chunk[0, 7:], 3)}")
+        action = queue.pop(0)
+        obs, *_ = env.step(action)
+        history.extend(action)
+
+
 def main() -> None:
     from incom.config import parse_overrides
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -92,7 +116,7 @@ def main() -> None:
     r = sub.add_parser("replay")
     r.add_argument("--demo", required=True)
     r.add_argument("--steps", type=int, nargs="+", default=[0, 1, 20, 59])
-    for name in ("teacher", "heldout", "rollouts"):
+    for name in ("teacher", "heldout", "rollouts", "ood"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
@@ -102,12 +126,16 @@ def main() -> None:
             q.add_argument("--data", required=True)
         if name == "rollouts":
             q.add_argument("--env-seeds", type=int, nargs="+", required=True)
+        if name == "ood":
+            q.add_argument("--env-seed", type=int, default=1)
+            q.add_argument("--steps", type=int, default=24)
+        if name in ("rollouts", "ood"):
             q.add_argument("--task", default="close")
             q.add_argument("--execute", type=int, default=4)
     args = p.parse_args()
     args.overrides = parse_overrides(getattr(args, "set", []))
     torch.set_num_threads(1)
-    {"replay": replay, "teacher": teacher, "heldout": heldout, "rollouts": rollouts}[args.cmd](args)
+    {"replay": replay, "teacher": teacher, "heldout": heldout, "rollouts": rollouts, "ood": ood}[args.cmd](args)
 
 
 if __name__ == "__main__":

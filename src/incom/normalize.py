@@ -8,13 +8,18 @@ from torch import nn
 from incom.layout import ActionLayout
 
 STAT_KEYS = ("action_low", "action_high", "proprio_mean", "proprio_std")
+# A proprio entry that varies less than this in the data (rad, m, or per second) counts as constant: dividing by
+# its tiny std made a 1 cm drift at evaluation hundreds of sigmas (benchmarks/results/quickstart.md, session 5).
+MIN_PROPRIO_STD = 1e-2
 
 
 class Normalizer(nn.Module):
-    """Maps actions to [-1, 1] (min/max) and proprio to zero mean, unit std.
+    """Maps actions to [-1, 1] by the data's min/max and proprio to zero mean, unit std (std >= MIN_PROPRIO_STD).
 
-    Stats are a dict with ``action_low``, ``action_high`` (A,) and ``proprio_mean``, ``proprio_std`` (S,);
-    layout bounds, when the layout has them, override the fitted action range.
+    Stats are a dict with ``action_low``, ``action_high`` (A,) and ``proprio_mean``, ``proprio_std`` (S,). The
+    fitted action range, clipped to the layout's bounds when it has them, is what the policy can output: a joint the
+    demos barely moved cannot be driven far (LeRobot's MIN_MAX, diffusion_policy's limits), and one they never moved
+    is output as its constant.
     """
 
     def __init__(self, action_dim: int, proprio_dim: int):
@@ -37,27 +42,30 @@ class Normalizer(nn.Module):
                 raise ValueError(f"stats[{key!r}] contains NaN or Inf")
             getattr(self, key).copy_(value)
         if layout is not None and layout.low is not None:
-            self.action_low.copy_(torch.tensor(layout.low))
-            self.action_high.copy_(torch.tensor(layout.high))
+            self.action_low.clamp_(min=torch.tensor(layout.low), max=torch.tensor(layout.high))
+            self.action_high.clamp_(min=torch.tensor(layout.low), max=torch.tensor(layout.high))
+        if (self.action_low > self.action_high).any():
+            raise ValueError(f"normalisation stats: action_low > action_high at dims "
+                             f"{torch.nonzero(self.action_low > self.action_high).flatten().tolist()}")
+        self.proprio_std.clamp_(min=MIN_PROPRIO_STD)
         self.fitted.fill_(True)
         return self
 
-    def _action_scale(self) -> tuple[torch.Tensor, torch.Tensor]:
-        # A dimension that never moved keeps scale 1 so it maps to 0 instead of dividing by zero.
+    def _action_scale(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         half = (self.action_high - self.action_low) / 2
-        half = torch.where(half > 1e-6, half, torch.ones_like(half))
-        return (self.action_high + self.action_low) / 2, half
+        moved = half > 1e-6
+        return (self.action_high + self.action_low) / 2, torch.where(moved, half, torch.ones_like(half)), moved
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
-        mid, half = self._action_scale()
+        mid, half, _ = self._action_scale()  # a dimension that never moved maps to 0 instead of dividing by 0
         return (a - mid) / half
 
     def unnormalize_action(self, a: torch.Tensor) -> torch.Tensor:
-        mid, half = self._action_scale()
-        return a * half + mid
+        mid, half, moved = self._action_scale()
+        return torch.where(moved, a * half + mid, mid)  # ... and is output as its constant
 
     def normalize_proprio(self, s: torch.Tensor) -> torch.Tensor:
-        return (s - self.proprio_mean) / self.proprio_std.clamp_min(1e-6)
+        return (s - self.proprio_mean) / self.proprio_std.clamp_min(1e-6)  # unfitted / old checkpoints: as saved
 
     def stats(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in STAT_KEYS}
