@@ -5,6 +5,7 @@
   heldout  held-out action MSE (incom.heldout) on a demo folder
   rollouts closed-loop episodes on given env seeds (e.g. the policy's own demo seeds), success and base summary
   ood      closed loop on one env seed: at each re-plan, the largest |normalised proprio| and the head/torso actions
+  drift    from eval JSONs (untrimmed) and demos: per episode, the largest sum of |head/torso action| over the episode
 
 Commands used (1 thread each):
   python benchmarks/diagnose.py replay --demo /work/exp/demos/close/HabLiteClose-v0_seed001000.h5
@@ -12,6 +13,7 @@ Commands used (1 thread each):
   python benchmarks/diagnose.py heldout --policy <policy dir> --data /work/exp/tables/demos/close_heldout
   python benchmarks/diagnose.py rollouts --policy <policy dir> --env-seeds 1000 1001 1002 1003 1004 1005
   python benchmarks/diagnose.py ood --policy <policy dir> --env-seed 1 --steps 24   (session 5)
+  python benchmarks/diagnose.py drift --evals /work/exp/s4/eval_*.json --demos runs/quickstart/demos   (session 5)
 """
 
 from __future__ import annotations
@@ -109,6 +111,22 @@ def ood(args) -> None:
         history.extend(action)
 
 
+def drift(args) -> None:
+    import glob
+
+    import h5py
+    body = slice(8, 11)  # Fetch head pan, head tilt, torso
+    for path in args.evals:
+        eps = json.loads(open(path).read())["episodes"]
+        s = [np.abs(np.array(e["actions"])[:, body]).sum(0).max() for e in eps]
+        print(f"{path}: {len(s)} episodes, min {min(s):.1f}, median {np.median(s):.1f}")
+    demos = []
+    for f in sorted(glob.glob(f"{args.demos}/*.h5")):
+        with h5py.File(f) as h:
+            demos.append(np.abs(h["traj_0/actions"][:, body]).sum(0).max())
+    print(f"{args.demos}: {len(demos)} demos, max {max(demos):.2f}")
+
+
 def main() -> None:
     from incom.config import parse_overrides
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -116,6 +134,9 @@ def main() -> None:
     r = sub.add_parser("replay")
     r.add_argument("--demo", required=True)
     r.add_argument("--steps", type=int, nargs="+", default=[0, 1, 20, 59])
+    d = sub.add_parser("drift")
+    d.add_argument("--evals", nargs="+", required=True)
+    d.add_argument("--demos", required=True)
     for name in ("teacher", "heldout", "rollouts", "ood"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)
@@ -135,7 +156,8 @@ def main() -> None:
     args = p.parse_args()
     args.overrides = parse_overrides(getattr(args, "set", []))
     torch.set_num_threads(1)
-    {"replay": replay, "teacher": teacher, "heldout": heldout, "rollouts": rollouts, "ood": ood}[args.cmd](args)
+    {"replay": replay, "teacher": teacher, "heldout": heldout, "rollouts": rollouts, "ood": ood,
+     "drift": drift}[args.cmd](args)
 
 
 if __name__ == "__main__":
