@@ -31,6 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--execute", type=int, default=4, help="actions run per Tp=8 chunk before re-planning")
     p.add_argument("--out", default="runs/quickstart")
     p.add_argument("--workers", type=int, default=2, help="simulator processes for collection and evaluation")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="policy config override passed on to incom train (repeatable)")
 
 
 def stage(name: str, argv: list[str], timings: dict) -> None:
@@ -52,6 +54,8 @@ def main(args) -> int:
              "--batch-size", str(args.batch_size), "--lr", "3e-4", "--warmup", "100",
              "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0",
              "--set", f"flow_temperature={args.flow_temperature}"]
+    for item in args.set:
+        train += ["--set", item]
     if (run / "checkpoints").exists():
         train.append("--resume")
     stage("train", train, timings)

@@ -37,6 +37,9 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     (tmp_path / "run" / "checkpoints").mkdir(parents=True)  # an interrupted run is resumed, not restarted
     calls.clear()
     assert run(tmp_path, ["--steps", "10"]) == 0 and "--resume" in calls[1]
+    calls.clear()
+    assert run(tmp_path, ["--set", "intent_token=false", "--set", "global_cond=true"]) == 0
+    assert calls[1][-5:-1] == ["--set", "intent_token=false", "--set", "global_cond=true"]  # then --resume
 
 
 def test_failing_stage_is_named(tmp_path, monkeypatch):
