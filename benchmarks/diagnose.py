@@ -113,11 +113,12 @@ def ood(args) -> None:
 
 def drift(args) -> None:
     import glob
+    from pathlib import Path
 
     import h5py
     body = slice(8, 11)  # Fetch head pan, head tilt, torso
     for path in args.evals:
-        eps = json.loads(open(path).read())["episodes"]
+        eps = json.loads(Path(path).read_text())["episodes"]
         s = [np.abs(np.array(e["actions"])[:, body]).sum(0).max() for e in eps]
         print(f"{path}: {len(s)} episodes, min {min(s):.1f}, median {np.median(s):.1f}")
     demos = []
