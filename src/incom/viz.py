@@ -74,13 +74,13 @@ def motion_segments(actions, layout, base_threshold: float = 0.05,
         raise ValueError(f"actions must be (T, {layout.dim}) for layout {layout.name!r}, got shape {a.shape}")
     arm = [i for i in layout.arm if not (layout.names and "gripper" in layout.names[i])]
 
-    def moving(dims, is_increment, threshold):
-        x = a[:, list(dims)]
-        step = x if is_increment else np.diff(x, axis=0, prepend=x[:1])
-        return segments(np.linalg.norm(step, axis=1) > threshold)
+    absolute = np.isin(np.arange(layout.dim), layout.absolute)
+    steps = np.where(absolute, np.diff(a, axis=0, prepend=a[:1]), a)
 
-    return {"base": moving(layout.base, layout.base_is_increment, base_threshold),
-            "arm": moving(arm, layout.arm_is_increment, arm_threshold)}
+    def moving(dims, threshold):
+        return segments(np.linalg.norm(steps[:, list(dims)], axis=1) > threshold)
+
+    return {"base": moving(layout.base, base_threshold), "arm": moving(arm, arm_threshold)}
 
 
 def load_episode(path, episode: int = 0) -> tuple[dict, dict]:

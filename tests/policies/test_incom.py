@@ -234,3 +234,37 @@ def test_proprio_dims_select_what_the_policy_reads(tmp_path):
     for bad in ([0, 37], [], [3, 3]):
         with pytest.raises(ValueError, match="proprio_dims"):
             micro(proprio_dims=bad)
+
+
+def _kinematic_batch(base=(0.0, 0.0), arm=0.0, gripper=None):
+    b = batch(B=1)
+    h = torch.zeros(1, 8, 13)
+    h[..., 7] = 1.0  # Fetch's gripper is an absolute target: held open, it is no motion
+    h[..., 11], h[..., 12] = base
+    h[..., 0] = arm
+    if gripper is not None:
+        h[0, :, 7] = torch.tensor(gripper)
+    b["action_history"], b["history_mask"] = h, torch.ones(1, 8, dtype=torch.bool)
+    return b
+
+
+@pytest.mark.parametrize("case,expect", [
+    (dict(), "uniform"),
+    (dict(base=(0.8, 0.0)), 2),  # driving -> D
+    (dict(arm=0.3), 0),  # arm only -> S
+    (dict(gripper=[1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, 1.0]), "not_D"),
+])
+def test_kinematic_target_through_forward_with_an_asymmetric_normaliser(case, expect):
+    """w* from the raw history: min/max normalisation maps 0 away from 0, which must not count as motion."""
+    policy = micro()
+    low, high = [-0.3] * 13, [0.9] * 13
+    low[11], high[11] = -0.2, 1.0
+    policy.set_normalization({"action_low": low, "action_high": high, "proprio_mean": [0.1] * 37,
+                              "proprio_std": [0.5] * 37})
+    w = policy(_kinematic_batch(**case))[1]["w_star"][0]
+    if expect == "uniform":
+        assert torch.allclose(w, torch.full((3,), 1 / 3))
+    elif expect == "not_D":
+        assert w[2] < w[0]
+    else:
+        assert w.argmax() == expect and w[expect] > 0.9

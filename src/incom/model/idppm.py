@@ -52,20 +52,22 @@ def kinematic_activity(action_history: torch.Tensor, history_mask: torch.Tensor,
                        alpha: float = 1.0) -> tuple[torch.Tensor, torch.Tensor]:
     """(I_base, I_arm) per sample, Eq. 2: mean L2 norm of the per-step increments over the valid history.
 
-    Parts that are already increments (velocities, joint deltas) use the action itself; absolute parts use
-    a_t - a_{t-1} over consecutive valid steps.
+    ``action_history`` is in robot units (not normalised: min/max scaling moves 0 away from 0). Increment dims
+    use the action itself, the layout's absolute dims a_t - a_{t-1}; a part with absolute dims counts a step only
+    when its predecessor is valid too.
     """
-    def activity(idx, is_increment):
-        part = action_history[..., list(idx)]
-        if is_increment:
-            norms, valid = part.norm(dim=-1), history_mask
-        else:
-            norms = (part[:, 1:] - part[:, :-1]).norm(dim=-1)
-            valid = history_mask[:, 1:] & history_mask[:, :-1]
-        valid = valid.float()
+    absolute = torch.zeros(layout.dim, dtype=torch.bool, device=action_history.device)
+    absolute[list(layout.absolute)] = True
+    prev = torch.cat([action_history[:, :1], action_history[:, :-1]], dim=1)
+    steps = torch.where(absolute, action_history - prev, action_history)
+    has_prev = torch.cat([torch.zeros_like(history_mask[:, :1]), history_mask[:, :-1]], dim=1) & history_mask
+
+    def activity(idx):
+        valid = (has_prev if absolute[list(idx)].any() else history_mask).float()
+        norms = steps[..., list(idx)].norm(dim=-1)
         return (norms * valid).sum(1) / valid.sum(1).clamp_min(1)
 
-    return activity(layout.base, layout.base_is_increment), alpha * activity(layout.arm, layout.arm_is_increment)
+    return activity(layout.base), alpha * activity(layout.arm)
 
 
 def kinematic_target(i_base: torch.Tensor, i_arm: torch.Tensor, smoothing: float = 0.01) -> torch.Tensor:

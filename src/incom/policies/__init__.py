@@ -5,7 +5,7 @@ from incom.policies.base import Policy, available_policies, policy_class, regist
 # Each import registers one policy name; a missing optional file must not hide the others.
 import importlib as _importlib
 
-for _mod in ("incom", "dp", "act", "dspv2", "wbvima"):
+for _mod in ("incom", "dp", "act", "dspv2", "wbvima", "mlp"):
     try:
         _importlib.import_module(f"incom.policies.{_mod}")
     except ModuleNotFoundError as _e:

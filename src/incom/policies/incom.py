@@ -216,11 +216,13 @@ class InComPolicy(Policy):
         total = flow
         logs["loss/flow"] = flow.detach()
         if c.scale_weights == "intent":
-            i_base, i_arm = kinematic_activity(norm["action_history"], norm["history_mask"], self.layout,
+            # Robot units: the kinematic target measures motion, which normalisation would offset and rescale.
+            i_base, i_arm = kinematic_activity(batch["action_history"].float(), norm["history_mask"], self.layout,
                                                c.kinematic_alpha)
-            l_scale = scale_loss(enc["logits"], kinematic_target(i_base, i_arm), c.lambda_ent)
+            w_star = kinematic_target(i_base, i_arm)
+            l_scale = scale_loss(enc["logits"], w_star, c.lambda_ent)
             total = total + c.lambda_scale * l_scale
-            logs["loss/scale"] = l_scale.detach()
+            logs["loss/scale"], logs["w_star"] = l_scale.detach(), w_star
         if enc["align"] is not None:
             total = total + c.lambda_align * enc["align"]
             logs["loss/align"] = enc["align"].detach()
