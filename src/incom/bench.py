@@ -1,11 +1,14 @@
 """``incom bench latency``: encoder / decoder-step / chunk timings, side by side in one run, with peak memory.
+``incom bench train-step``: training throughput of one policy (loader, forward, backward, optimiser, modules).
 
-Each policy is measured in its own fresh process (so peak memory is its own); figures are medians after warm-up.
+Latency measures each policy in its own fresh process (so peak memory is its own); train-step runs in-process.
+Figures are medians after warm-up.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -14,10 +17,12 @@ import resource
 import statistics
 import sys
 import time
+from pathlib import Path
 
 import torch
 
 from incom.batch import batch_to
+from incom.config import parse_overrides, point_count
 from incom.model.flow import glob_kwargs
 
 
@@ -35,6 +40,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     lat.add_argument("--compile", action="store_true", help="also time torch.compile'd decoder (checked equal)")
     lat.add_argument("--json", dest="json_path", help="write the figures here")
     lat.add_argument("--md", dest="md_path", help="write the table (with command, machine and load) here")
+    ts = sub.add_parser("train-step", help="ms per training step: loader, forward, backward, optimiser")
+    ts.add_argument("--policy", default="incom", help="registered policy name")
+    ts.add_argument("--preset", default="tiny", choices=["tiny", "paper"])
+    ts.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="policy config override, dotted keys, JSON values (repeatable)")
+    ts.add_argument("--batch-size", type=int, default=16)
+    ts.add_argument("--data", help="demo folder: time its batches through a DataLoader (default: synthetic)")
+    ts.add_argument("--num-workers", type=int, default=0, help="DataLoader workers with --data")
+    ts.add_argument("--repeats", type=int, default=10)
+    ts.add_argument("--warmup", type=int, default=2)
+    ts.add_argument("--threads", type=int, default=2)
+    ts.add_argument("--json", dest="json_path", help="write the figures (with command, machine, load) here")
 
 
 def median_ms(fn, repeats: int, warmup: int, sync) -> float:
@@ -50,13 +67,12 @@ def median_ms(fn, repeats: int, warmup: int, sync) -> float:
     return statistics.median(times)
 
 
-def observation(policy, device):
+def observation(policy, device, batch_size: int = 1, with_targets: bool = False):
     from incom.testing import random_batch
 
     c = policy.config
-    n_points = getattr(getattr(c, "points", None), "n_points", 1024)
-    obs = random_batch(1, A=c.action_dim, S=c.proprio_dim, V=len(c.cameras), H=c.history, Tp=c.horizon,
-                       img=128, N=n_points, with_targets=False)
+    obs = random_batch(batch_size, A=c.action_dim, S=c.proprio_dim, V=len(c.cameras), H=c.history,
+                       Tp=c.horizon, img=128, N=point_count(c), with_targets=with_targets)
     return batch_to(obs, device)
 
 
@@ -157,6 +173,10 @@ def table(rows: list[dict]) -> str:
 
 
 def main(args) -> int:
+    return train_step_main(args) if args.bench == "train-step" else latency_main(args)
+
+
+def latency_main(args) -> int:
     rows = []
     for name in args.policies:
         rows.append(run_isolated(name=name, preset=args.preset, device=args.device, repeats=args.repeats,
@@ -181,3 +201,203 @@ def main(args) -> int:
         with open(args.md_path, "w") as f:
             f.write(f"{header}\n\n{table(rows)}\n")
     return 1 if any("error" in r for r in rows) else 0
+
+
+# --- incom bench train-step ------------------------------------------------------------------------------
+SCOPE = "incom.bench::"  # profiler range names: SCOPE + top-level child name
+BACKWARD_NODE = "autograd::engine::evaluate_function: "
+
+
+def _plausible_stats(config) -> dict:
+    A, S = config.action_dim, config.proprio_dim
+    return {"action_low": -torch.ones(A), "action_high": torch.ones(A), "proprio_mean": torch.zeros(S),
+            "proprio_std": torch.ones(S)}
+
+
+def _policy_and_data(args):
+    """The policy with a fitted normaliser, and the --data dataset (None: synthetic batches)."""
+    from incom import data
+    from incom.policies import make_policy
+
+    overrides = parse_overrides(args.set)
+    policy = make_policy(args.policy, args.preset, **overrides)
+    if args.data is None:
+        policy.set_normalization(_plausible_stats(policy.config))
+        return policy, None
+    dataset = data.make_dataset([Path(args.data)], policy.config)
+    dim = getattr(dataset, "proprio_dim", None)
+    if dim not in (None, policy.config.proprio_dim) and "proprio_dim" not in overrides:  # as incom train does
+        policy = make_policy(args.policy, args.preset, **{**overrides, "proprio_dim": dim})
+    stats = dataset.stats() if hasattr(dataset, "stats") else _plausible_stats(policy.config)
+    policy.set_normalization(stats)
+    return policy, dataset
+
+
+def _batches(policy, dataset, args):
+    """Endless (batch, ms spent waiting for it): one synthetic batch over and over, or --data's DataLoader."""
+    if dataset is None:
+        batch = observation(policy, "cpu", args.batch_size, with_targets=True)
+        while True:
+            yield batch, 0.0
+    from torch.utils.data import DataLoader
+
+    from incom.train import ResumableBatchSampler
+
+    sampler = ResumableBatchSampler(len(dataset), args.batch_size, seed=0)  # endless, as incom train's
+    loader = iter(DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers))
+    while True:
+        t0 = time.perf_counter()
+        batch = next(loader)
+        yield batch, (time.perf_counter() - t0) * 1000
+
+
+def _train_step(policy, optimizer, batch) -> dict:
+    """One step as incom train takes it (gradients clipped at its default norm 1); ms per phase."""
+    t0 = time.perf_counter()
+    loss, _ = policy(batch)
+    t1 = time.perf_counter()
+    loss.backward()
+    t2 = time.perf_counter()
+    torch.nn.utils.clip_grad_norm_(policy.parameters(), 1.0)
+    optimizer.step()
+    optimizer.zero_grad(set_to_none=True)
+    t3 = time.perf_counter()
+    return {"forward_ms": (t1 - t0) * 1000, "backward_ms": (t2 - t1) * 1000, "optimizer_ms": (t3 - t2) * 1000}
+
+
+def _medians(steps: list[dict]) -> dict:
+    return {key: statistics.median(step[key] for step in steps) for key in steps[0]}
+
+
+class _Scope:
+    """A profiler range from the first call into a child's modules until it returns (inner calls nest)."""
+
+    def __init__(self, name: str):
+        self.name, self.depth, self.range = SCOPE + name, 0, None
+
+    def enter(self, *_):
+        if self.depth == 0:
+            self.range = torch.profiler.record_function(self.name).__enter__()
+        self.depth += 1
+
+    def exit(self, *_):
+        self.depth -= 1
+        if self.depth == 0:
+            self.range.__exit__(None, None, None)
+
+
+@contextlib.contextmanager
+def _module_scopes(policy):
+    """Hooks on every module of each top-level child; they only open and close profiler ranges."""
+    handles = []
+    for name, child in policy.named_children():
+        scope = _Scope(name)
+        for module in child.modules():
+            handles.append(module.register_forward_pre_hook(scope.enter))
+            handles.append(module.register_forward_hook(scope.exit, always_call=True))
+    try:
+        yield
+    finally:
+        for handle in handles:
+            handle.remove()
+
+
+def _scope_of(event) -> str | None:
+    while event is not None and not event.name.startswith(SCOPE):
+        event = event.cpu_parent
+    return None if event is None else event.name[len(SCOPE):]
+
+
+def _per_module(events, names: list[str]) -> dict[str, dict]:
+    """Forward ms = the child's profiler ranges; backward ms = the autograd nodes its forward ops created."""
+    out = {name: {"forward_ms": 0.0, "backward_ms": 0.0} for name in names}
+    owner, backward = {}, []
+    for e in sorted(events, key=lambda e: e.time_range.start):
+        if e.name.startswith(BACKWARD_NODE):
+            backward.append(e)
+        elif e.name.startswith(SCOPE):
+            out[e.name[len(SCOPE):]]["forward_ms"] += e.cpu_time_total / 1000
+        elif e.sequence_nr >= 0 and not backward:  # composite ops record a node's number before its maker
+            owner[e.sequence_nr] = _scope_of(e)
+    last = None
+    for e in backward:
+        # AccumulateGrad has no sequence number; the engine runs it right after the node that fed it.
+        if not e.name.endswith("AccumulateGrad"):
+            last = owner.get(e.sequence_nr)
+        if last is not None:
+            out[last]["backward_ms"] += e.cpu_time_total / 1000
+    return out
+
+
+def _profiled_step(policy, optimizer, batch) -> tuple[dict, dict]:
+    names = [name for name, _ in policy.named_children()]
+    cpu = [torch.profiler.ProfilerActivity.CPU]
+    with _module_scopes(policy), torch.profiler.profile(activities=cpu) as prof:
+        phases = _train_step(policy, optimizer, batch)
+    modules = _per_module(prof.events(), names)
+    for name, child in policy.named_children():
+        modules[name]["params_m"] = sum(p.numel() for p in child.parameters()) / 1e6
+    return phases, modules
+
+
+def train_step_table(r: dict) -> str:
+    source = f"--data {r['data']} ({r['num_workers']} workers)" if r["data"] else "one synthetic batch"
+    phases = (("loader_ms", "loader (wait for the batch)"), ("forward_ms", "forward (loss)"),
+              ("backward_ms", "backward"), ("optimizer_ms", "optimiser (clip + Adam + zero_grad)"),
+              ("step_ms", "step"))
+    lines = [(f"incom bench train-step: {r['policy']} {r['preset']} ({r['params_m']:.2f} M params), batch "
+              f"{r['batch_size']}, {source}, torch threads {r['threads']}; median of {r['repeats']} steps "
+              f"after {r['warmup']} warm-up"), "", "| phase | ms |", "|---|---|"]
+    lines += [f"| {label} | {r[key]:.1f} |" for key, label in phases]
+    lines += [f"\nsamples/s: {r['samples_per_s']:.1f}", "",
+              ("One profiled step (profiler overhead included), per top-level module: forward = time inside "
+               "calls to its modules, backward = its autograd nodes"), "",
+              "| module | params M | forward ms | backward ms |", "|---|---|---|---|"]
+    rows = [(name, f"{m['params_m']:.3f}", m) for name, m in r["modules"].items()]
+    rows += [("(outside these modules)", "-", r["outside_modules"]),
+             ("profiled step", "-", r["profiled_step"])]
+    lines += [f"| {name} | {params} | {m['forward_ms']:.2f} | {m['backward_ms']:.2f} |"
+              for name, params, m in rows]
+    return "\n".join(lines)
+
+
+def train_step_main(args) -> int:
+    """Phases: medians of unprofiled steps. Modules: one profiled step; a module another top-level child calls
+    counts in both, and work a child's methods do outside its modules' calls (FlowHead.loss) is outside."""
+    load = os.getloadavg()
+    for flag in ("repeats", "batch_size", "threads"):
+        if getattr(args, flag) < 1:
+            raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
+    from incom.train import make_optimizer
+
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    policy, dataset = _policy_and_data(args)
+    policy.train()
+    optimizer = make_optimizer((p for p in policy.parameters() if p.requires_grad), lr=1e-4)  # train's --lr
+    batches = _batches(policy, dataset, args)
+    steps = []
+    for i in range(args.warmup + args.repeats):
+        batch, loader_ms = next(batches)
+        phases = _train_step(policy, optimizer, batch)
+        if i >= args.warmup:
+            steps.append({"loader_ms": loader_ms, **phases})
+    result = {"command": " ".join(sys.argv), "policy": args.policy, "preset": args.preset, "set": args.set,
+              "batch_size": args.batch_size, "data": args.data, "num_workers": args.num_workers,
+              "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
+              "torch": torch.__version__,
+              "machine": {"processor": platform.processor(), "machine": platform.machine(),
+                          "cpu_count": os.cpu_count()},
+              "load_average_start": list(load),
+              "params_m": sum(p.numel() for p in policy.parameters()) / 1e6, **_medians(steps)}
+    result["step_ms"] = sum(result[k] for k in ("loader_ms", "forward_ms", "backward_ms", "optimizer_ms"))
+    result["samples_per_s"] = args.batch_size / (result["step_ms"] / 1000)
+    result["profiled_step"], result["modules"] = _profiled_step(policy, optimizer, next(batches)[0])
+    result["outside_modules"] = {
+        key: result["profiled_step"][key] - sum(m[key] for m in result["modules"].values())
+        for key in ("forward_ms", "backward_ms")}
+    print(train_step_table(result))
+    if args.json_path:
+        with open(args.json_path, "w") as f:
+            json.dump(result, f, indent=2)
+    return 0

@@ -14,7 +14,7 @@ COMMANDS = {
     "eval": ("incom.evaluate", "evaluate a trained policy with the paper's protocol"),
     "serve": ("incom.serve.server", "serve a trained policy over WebSocket + msgpack"),
     "bench": ("incom.bench", "benchmarks (latency, ...)"),
-    "plot": ("incom.viz", "plots: scale-weights, attention, success"),
+    "plot": ("incom.viz", "plots: scale-weights, attention, success, learning-curve"),
 }
 
 

@@ -67,6 +67,11 @@ def build_scheduler(optimizer: torch.optim.Optimizer, steps: int, warmup: int = 
     return get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=warmup, num_training_steps=steps)
 
 
+def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
+    """Adam (the paper's); the multi-tensor (foreach) update, one kernel per op for all parameters, not one each."""
+    return torch.optim.Adam(list(params), lr=lr, foreach=True)
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data", nargs="+", help="demo folder(s); several train one multi-task policy")
     p.add_argument("--out", required=True, help="run dir (checkpoints/, tb/, train_config.json)")
@@ -247,7 +252,7 @@ def main(args: argparse.Namespace) -> int:
         policy = _match_dataset(policy, dataset, args, acc)
         policy.set_normalization(dataset.stats())
     params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=args.lr)
+    optimizer = make_optimizer(params, args.lr)
     scheduler = build_scheduler(optimizer, args.steps, args.warmup)
     ema = _make_ema(policy, args.ema)
     meta = {"seed": args.seed, "n": len(dataset), "batch_size": args.batch_size}

@@ -6,6 +6,9 @@
   a 3×5 grid of heat maps over the image with white hollow circles at the query centres (App. "Visualization
   Analysis of Feature Receptive Field and Multi-scale Spatial Attention").
 - ``success``: grouped bar chart of mean ± std success rate per (method, task).
+- ``learning-curve``: held-out action MSE (and success rate) of every checkpoint against training samples seen,
+  per label the mean over its runs (training seeds) with a min-max band and each run as a thin line
+  (``incom.curve`` measures and caches the figures).
 
 ``success`` reads ``incom eval`` result JSONs (``task``, ``policy``, ``mean``, ``std``, optional ``run``) and
 tables JSONs (e.g. ``benchmarks/results/tables.json``) of this schema, rates as fractions in [0, 1]::
@@ -290,6 +293,54 @@ def plot_success(paths, out, note: str = "") -> Path:
     return _save(fig, out)
 
 
+# --- learning curve -----------------------------------------------------------------------------------------
+
+def plot_learning_curve(result: dict, out, note: str = "") -> Path:
+    """Plot an ``incom.curve.learning_curves`` result: MSE (left) and, when measured, success (right)."""
+    panels = [("mse", "held-out action MSE (normalised)", 1.0)]
+    if result.get("eval"):
+        panels.append(("success", "success rate (%)", 100.0))
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.2), squeeze=False)
+    for ax, (key, ylabel, scale) in zip(axes[0], panels):
+        for i, (label, curve) in enumerate(result["curves"].items()):
+            for run in curve["runs"]:
+                rows = run["checkpoints"]
+                ax.plot([r["samples_seen"] for r in rows], [scale * r[key] for r in rows], color=f"C{i}",
+                        lw=0.7, alpha=0.45)
+            x = [m["samples_seen"] for m in curve["mean"]]
+            lo, hi = ([scale * m[key][k] for m in curve["mean"]] for k in ("min", "max"))
+            ax.fill_between(x, lo, hi, color=f"C{i}", alpha=0.15, lw=0)
+            ax.plot(x, [scale * m[key]["mean"] for m in curve["mean"]], color=f"C{i}", lw=2, marker="o", ms=3,
+                    label=f"{label} ({len(curve['runs'])} run{'s' if len(curve['runs']) > 1 else ''})")
+        # Checkpoints are spaced evenly in steps but the interesting early part is short: log samples.
+        ax.set_xscale("log")
+        ax.set(xlabel="training samples seen (step × batch size)", ylabel=ylabel)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    axes[0, 0].set_yscale("log")  # MSE falls by orders of magnitude over training
+    axes[0, 0].set_title(f"held-out {result['heldout']}, {result['samples']} windows", fontsize=9)
+    if result.get("eval"):
+        ev = result["eval"]
+        axes[0, 1].set(ylim=(-2, 102))
+        axes[0, 1].set_title(f"{ev['task']}: {ev['episodes']} episodes, seed {ev['seed']}, "
+                             f"execute {ev['execute']}", fontsize=9)
+    fig.suptitle(f"learning curve: mean over runs, min-max band, thin lines = runs{note}", fontsize=10)
+    return _save(fig, out)
+
+
+def curves_arg(specs: list[str]) -> dict[str, list[Path]]:
+    """Repeated ``--curve LABEL=RUN[,RUN...]`` -> ``{label: [run, ...]}`` (labels unique)."""
+    from incom.curve import parse_curve
+    curves: dict[str, list[Path]] = {}
+    for spec in specs:
+        label, runs = parse_curve(spec)
+        if label in curves:
+            raise ValueError(f"--curve: label {label!r} given twice; list all its runs in one --curve")
+        curves[label] = runs
+    return curves
+
+
 # --- CLI ----------------------------------------------------------------------------------------------------
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -311,7 +362,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c = sub.add_parser("success", help="bar chart of mean ± std success per (method, task)")
     c.add_argument("--results", nargs="+", required=True, help="eval result JSONs and/or tables JSONs")
     c.add_argument("--out", default="success.png")
-    for q in (s, a, c):
+    lc = sub.add_parser("learning-curve", help="held-out MSE (and success) of each checkpoint against "
+                        "training samples; train the runs with a large --keep")
+    lc.add_argument("--curve", action="append", required=True, metavar="LABEL=RUN[,RUN...]",
+                    help="one curve: runs of one config (training seeds) under one label; repeatable")
+    lc.add_argument("--heldout", required=True, help="held-out demo folder (never trained on)")
+    lc.add_argument("--samples", type=int, default=128, help="held-out windows per checkpoint")
+    lc.add_argument("--task", help="also roll out each checkpoint on this task (simulator) for success")
+    lc.add_argument("--episodes", type=int, default=20, help="rollouts per checkpoint with --task")
+    lc.add_argument("--seed", type=int, default=0, help="evaluation seed with --task")
+    lc.add_argument("--execute", type=int, default=4, help="actions run per chunk before re-planning")
+    lc.add_argument("--workers", type=int, default=1, help="parallel env processes with --task")
+    lc.add_argument("--device", default=None, help="default: cuda when available, else cpu")
+    lc.add_argument("--out", default="learning_curve.png")
+    lc.add_argument("--json", help="figures JSON (default: --out with .json)")
+    for q in (s, a, c, lc):
         q.add_argument("--title-note", default="", help="text appended to the title (e.g. ' (synthetic)')")
 
 
@@ -322,6 +387,16 @@ def main(args: argparse.Namespace) -> int:
     elif args.plot == "attention":
         note = args.title_note or (" — untrained, random weights" if args.preset else "")
         plot_attention(load_vision(args.run, args.preset, args.seed), load_image(args.image), args.out, note)
-    else:
+    elif args.plot == "success":
         plot_success(args.results, args.out, args.title_note)
+    else:
+        from incom.curve import learning_curves
+        result = learning_curves(curves_arg(args.curve), args.heldout, samples=args.samples, task=args.task,
+                                 episodes=args.episodes, seed=args.seed, execute=args.execute,
+                                 workers=args.workers, device=args.device)
+        js = Path(args.json) if args.json else Path(args.out).with_suffix(".json")
+        js.parent.mkdir(parents=True, exist_ok=True)
+        js.write_text(json.dumps(result, indent=1))
+        print(f"wrote {js}")
+        plot_learning_curve(result, args.out, args.title_note)
     return 0

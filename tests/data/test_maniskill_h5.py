@@ -257,3 +257,19 @@ def test_open_file_cap_closes_old_handles(make_h5, tmp_path, monkeypatch):
         for i in range(len(capped)):
             torch.testing.assert_close(capped[i]["proprio"], first[i])
             assert len(capped._handles) <= 2
+
+
+def test_sample_cache_serves_identical_samples_without_rereading(demo_h5, monkeypatch):
+    cold = ManiSkillH5Dataset([demo_h5], n_points=32, sample_cache_mb=0)
+    ds = ManiSkillH5Dataset([demo_h5], n_points=32)
+    first = ds[9]
+    first["extra"] = torch.zeros(1)  # a caller's own key must not leak into the cache
+    monkeypatch.setattr(ds, "_load", lambda i: pytest.fail("a cached sample was loaded again"))
+    again = ds[9]
+    assert "extra" not in again
+    for k, v in cold[9].items():
+        torch.testing.assert_close(again[k], v, rtol=0, atol=0, msg=k)
+    loads = []
+    monkeypatch.setattr(cold, "_load", lambda i: loads.append(i) or {"step": torch.tensor(i)})
+    cold[9], cold[9]
+    assert loads == [9, 9]  # sample_cache_mb=0: off

@@ -74,3 +74,12 @@ def test_fused_tokens_depend_on_geometry_and_semantics():
     base = darm(pts, patches)[0][0].feats
     moved = [TokenSet(p.feats, p.pos + 0.5, p.mask) for p in patches]
     assert not torch.allclose(base, darm(pts, moved)[0][0].feats, atol=1e-4)
+
+
+def test_refine_as_matrix_products_equals_the_1x1_convolutions():
+    from incom.model.darm import DARMLevel
+    torch.manual_seed(0)
+    level = DARMLevel(16, DARMConfig())
+    a_geo, a_sem = torch.randn(2, 5, 7), torch.randn(2, 5, 7)
+    conv = level.f_refine(torch.stack([a_geo, a_sem], dim=1)).squeeze(1)
+    assert torch.allclose(level.refine(a_geo, a_sem), conv, atol=1e-6)

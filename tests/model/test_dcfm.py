@@ -175,3 +175,46 @@ def test_sample_prediction_integrates_to_the_predicted_chunk_and_regresses_it():
     assert loss_v.item() > 0.1
     with pytest.raises(ValueError, match="prediction"):
         FlowHead(CleanChunk(target), FETCH, TP, prediction="epsilon")
+
+
+@pytest.mark.parametrize("mode", ["dcfm", "shared", "sequential"])
+def test_adaln_modulates_every_mode_and_starts_as_identity_blocks(mode):
+    a, t, c, m = inputs()
+    g = torch.randn(B, D)
+    dec = decoder(mode=mode, adaln=True).eval()
+    branches = dec.branches()
+    out = dec(a, t, c, m, glob=g)
+    assert torch.allclose(out, dec(a, t, c, m, glob=g + 1.0))  # zero-initialised gates: blocks are identities
+    for b in branches:
+        for blk in b.blocks:
+            torch.nn.init.normal_(blk.ada[1].weight, std=0.1)
+    assert not torch.allclose(dec(a, t, c, m, glob=g), dec(a, t, c, m, glob=g + 1.0))
+    assert not torch.allclose(dec(a, t, c, m, glob=g), dec(a, t + 0.3, c, m, glob=g))  # time reaches the blocks
+    with pytest.raises(ValueError, match="adaln"):
+        dec(a, t, c, m)
+
+
+def test_batched_key_value_projection_equals_per_block():
+    from incom.model.dcfm import project_kv, project_kv_blocks
+    dec = decoder()
+    _, _, c, _ = inputs()
+    attns = [blk.cross_attn for blk in dec.base.blocks]
+    for (k1, v1), mha in zip(project_kv_blocks(attns, c), attns):
+        k2, v2 = project_kv(mha, c)
+        assert torch.allclose(k1, k2, atol=1e-6) and torch.allclose(v1, v2, atol=1e-6)
+
+
+def test_several_flow_samples_share_the_observation_and_are_each_a_flow_loss():
+    """k draws per observation: the loss is the mean of k single-draw losses on the repeated batch."""
+    a, _, c, m = inputs()
+    net = decoder()
+    many = FlowHead(net, FETCH, TP, samples=3)
+    loss, _ = many.loss(c, m, a, generator=torch.Generator().manual_seed(5))
+    one = FlowHead(net, FETCH, TP, samples=1)
+    rep = lambda x: x.repeat_interleave(3, dim=0)
+    ref, _ = one.loss(rep(c), rep(m), rep(a), generator=torch.Generator().manual_seed(5))
+    assert torch.allclose(loss, ref, atol=1e-5)
+    loss.backward()
+    assert all(p.grad is not None for p in net.base.blocks[0].cross_attn.parameters())
+    with pytest.raises(ValueError, match="samples"):
+        FlowHead(net, FETCH, TP, samples=0)

@@ -268,3 +268,18 @@ def test_kinematic_target_through_forward_with_an_asymmetric_normaliser(case, ex
         assert w[2] < w[0]
     else:
         assert w.argmax() == expect and w[expect] > 0.9
+
+
+def test_adaln_and_several_flow_samples_train_and_round_trip(tmp_path):
+    from incom.policies import Policy
+    policy = micro(adaln=True, flow_samples=3)
+    loss, logs = policy(batch())
+    loss.backward()
+    assert torch.isfinite(loss) and logs["loss/flow"] > 0
+    policy.eval()
+    obs = batch(seed=2)
+    obs.pop("actions")
+    a = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    policy.save(tmp_path / "p")
+    b = Policy.load(tmp_path / "p").predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a, b)

@@ -146,12 +146,14 @@ class ManiSkillH5Dataset(Dataset):
     gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
     The 2 GiB default holds ~80 decoded 128² two-camera demos: random sampling then inflates each chunk once
     (``benchmarks/cache_speed.py`` on 30 demos: 2.4 ms/sample warm vs 31 ms with 256 MB, 19 ms with no cache).
+    ``sample_cache_mb`` bounds each process's cache of finished samples (decoded, fused into a point cloud): a
+    sample is a pure function of its index, so later epochs skip decoding and fusion; 0 turns it off.
     """
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
                  success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
-                 default_root_pose: Sequence[float] | None = None):
+                 sample_cache_mb: float = 2048, default_root_pose: Sequence[float] | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
         if pad not in PAD_MODES:
@@ -170,7 +172,7 @@ class ManiSkillH5Dataset(Dataset):
             raise ValueError(f"no episodes in {[str(f) for f in self.files]}"
                              + (" (success_only=True kept none)" if success_only else ""))
         self.index = EpisodeIndex([ep.length for ep in self.episodes])
-        self.cache_mb = cache_mb
+        self.cache_mb, self.sample_cache_mb = cache_mb, sample_cache_mb
         self._pid: int | None = None
         self._process_state()
 
@@ -281,6 +283,7 @@ class ManiSkillH5Dataset(Dataset):
         if self._pid != os.getpid():
             self._handles, self._members, self._pid = {}, {}, os.getpid()
             self._blocks = _BlockCache(int(self.cache_mb * 2**20))
+            self._samples, self._sample_bytes = {}, 0
 
     def _file(self, file_idx: int) -> h5py.File:
         self._process_state()
@@ -317,7 +320,7 @@ class ManiSkillH5Dataset(Dataset):
 
     def __getstate__(self):
         state = self.__dict__.copy()
-        state.update(_handles={}, _members={}, _pid=None, _blocks=None)
+        state.update(_handles={}, _members={}, _pid=None, _blocks=None, _samples={}, _sample_bytes=0)
         return state
 
     def _read_obs(self, ep: _Episode, t: int) -> dict:
@@ -337,7 +340,18 @@ class ManiSkillH5Dataset(Dataset):
         return torch.Generator().manual_seed(int(seed))
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        e, t = self.index.locate(int(index))
+        self._process_state()
+        index = int(index)
+        if index in self._samples:
+            return dict(self._samples[index])  # a new dict: callers may add keys; tensors are never written to
+        out = self._load(index)
+        size = sum(v.numel() * v.element_size() for v in out.values())
+        if self._sample_bytes + size <= self.sample_cache_mb * 2**20:  # full: later samples are loaded every time
+            self._samples[index], self._sample_bytes = out, self._sample_bytes + size
+        return dict(out)
+
+    def _load(self, index: int) -> dict[str, torch.Tensor]:
+        e, t = self.index.locate(index)
         ep = self.episodes[e]
         where = f"{self.files[ep.file]} {ep.key} step {t}"
         lo, hi = window_bounds(t, ep.length, self.history, self.horizon)

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from incom.model.sinkhorn import sinkhorn
@@ -55,9 +56,16 @@ class DARMLevel(nn.Module):
         a_sem = self.q_sem(pts.feats) @ self.k_sem(patches.feats).transpose(1, 2) * self.scale
         return a_geo, a_sem
 
+    def refine(self, a_geo: torch.Tensor, a_sem: torch.Tensor) -> torch.Tensor:
+        """``f_refine`` on (B, Nq, Nk) pairs with the pair channels last: two small matrix products, not 1x1 convs
+        over (B, 2, Nq, Nk) images (the same weights and result, several times cheaper on CPU)."""
+        c1, c2 = self.f_refine[0], self.f_refine[2]
+        h = F.linear(torch.stack([a_geo, a_sem], dim=-1), c1.weight.flatten(1), c1.bias)
+        return F.linear(self.f_refine[1](h), c2.weight.flatten(1), c2.bias).squeeze(-1)
+
     def forward(self, pts: TokenSet, pe3d: torch.Tensor, patches: TokenSet, pe2d: torch.Tensor):
         a_geo, a_sem = self.affinities(pts, pe3d, patches, pe2d)
-        logits = self.f_refine(torch.stack([a_geo, a_sem], dim=1)).squeeze(1)
+        logits = self.refine(a_geo, a_sem)
         attn = masked_softmax(logits, patches.mask)
         x = self.norm1(pts.feats + self.out(attn @ self.value(patches.feats)))
         x = self.norm2(x + self.ffn(x))

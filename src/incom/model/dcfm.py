@@ -7,6 +7,9 @@ Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for
 ``unidirectional`` (exchange base -> arm only); ``stop_gradient`` and ``trend_token`` switches.
 ``global_cond``: a (B, D) vector (InCoM passes the proprio embedding) is added to the flow-time embedding of every
 token, as diffusion_policy's global_cond; the paper only says "conditioned on c", we also keep it as a token of c.
+``adaln``: every block's self-attention, cross-attention and FFN are modulated by flow time + the global vector
+(DiT's adaLN-Zero: shift, scale and a zero-initialised gate per sub-layer), a path that does not compete with the
+perception tokens for cross-attention weight.
 """
 
 from __future__ import annotations
@@ -52,10 +55,34 @@ def attend(mha: nn.MultiheadAttention, x, kv, key_mask=None) -> torch.Tensor:
     return mha.out_proj(out.transpose(1, 2).flatten(2))
 
 
+def project_kv_blocks(attns: list[nn.MultiheadAttention], x: torch.Tensor) -> list:
+    """``[project_kv(m, x) for m in attns]`` as one matrix product (the blocks share the context ``x``)."""
+    D, h = attns[0].embed_dim, attns[0].num_heads
+    w = torch.cat([m.in_proj_weight[D:] for m in attns])
+    b = torch.cat([m.in_proj_bias[D:] for m in attns])
+    kv = F.linear(x, w, b).chunk(2 * len(attns), dim=-1)
+    return [(_heads(kv[2 * i], h), _heads(kv[2 * i + 1], h)) for i in range(len(attns))]
+
+
+class Modulation:
+    """adaLN shift/scale/gate triples for (self-attention, cross-attention, FFN); identity when ``ada`` is None."""
+
+    def __init__(self, ada: nn.Module | None, cvec: torch.Tensor | None):
+        self.parts = ada(cvec)[:, None].chunk(9, dim=-1) if ada is not None else None
+
+    def norm(self, i: int, norm: nn.LayerNorm, x: torch.Tensor) -> torch.Tensor:
+        if self.parts is None:
+            return norm(x)
+        return norm(x) * (1 + self.parts[3 * i + 1]) + self.parts[3 * i]
+
+    def gate(self, i: int, y: torch.Tensor) -> torch.Tensor:
+        return y if self.parts is None else self.parts[3 * i + 2] * y
+
+
 class BranchBlock(nn.Module):
     """Pre-norm block; ``exchange`` is the inter-branch cross-attention (absent where nothing is exchanged)."""
 
-    def __init__(self, dim: int, heads: int, exchange: bool):
+    def __init__(self, dim: int, heads: int, exchange: bool, adaln: bool = False):
         super().__init__()
         mha = lambda: nn.MultiheadAttention(dim, heads, batch_first=True)
         self.n_self, self.self_attn = nn.LayerNorm(dim), mha()
@@ -64,27 +91,37 @@ class BranchBlock(nn.Module):
             self.n_x, self.n_kv, self.x_attn = nn.LayerNorm(dim), nn.LayerNorm(dim), mha()
         self.n_ff = nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
+        self.ada = nn.Sequential(nn.SiLU(), nn.Linear(dim, 9 * dim)) if adaln else None
+        if adaln:  # adaLN-Zero: every sub-layer starts as the identity
+            nn.init.zeros_(self.ada[1].weight)
+            nn.init.zeros_(self.ada[1].bias)
 
-    def attend(self, x, cond_kv, cond_mask):
-        h = self.n_self(x)
-        x = x + attend(self.self_attn, h, project_kv(self.self_attn, h))
-        return x + attend(self.cross_attn, self.n_cross(x), cond_kv, cond_mask)
+    def modulation(self, cvec: torch.Tensor | None) -> Modulation:
+        return Modulation(self.ada, cvec)
+
+    def attend(self, x, cond_kv, cond_mask, mod: Modulation | None = None):
+        mod = mod or Modulation(None, None)
+        h = mod.norm(0, self.n_self, x)
+        x = x + mod.gate(0, attend(self.self_attn, h, project_kv(self.self_attn, h)))
+        return x + mod.gate(1, attend(self.cross_attn, mod.norm(1, self.n_cross, x), cond_kv, cond_mask))
 
     def exchange(self, x, other):
         kv = self.n_kv(other)
         return x + attend(self.x_attn, self.n_x(x), project_kv(self.x_attn, kv))
 
-    def ff(self, x):
-        return x + self.ffn(self.n_ff(x))
+    def ff(self, x, mod: Modulation | None = None):
+        mod = mod or Modulation(None, None)
+        return x + mod.gate(2, self.ffn(mod.norm(2, self.n_ff, x)))
 
 
 class Branch(nn.Module):
-    def __init__(self, in_dim: int, dim: int, heads: int, blocks: int, horizon: int, trend: bool, exchange: bool):
+    def __init__(self, in_dim: int, dim: int, heads: int, blocks: int, horizon: int, trend: bool, exchange: bool,
+                 adaln: bool = False):
         super().__init__()
         self.embed = nn.Linear(in_dim, dim)
         self.pos = nn.Parameter(torch.randn(1, horizon, dim) * 0.02)
         self.trend = TrendToken(dim) if trend else None
-        self.blocks = nn.ModuleList(BranchBlock(dim, heads, exchange) for _ in range(blocks))
+        self.blocks = nn.ModuleList(BranchBlock(dim, heads, exchange, adaln) for _ in range(blocks))
         self.norm = nn.LayerNorm(dim)
         self.head = nn.Linear(dim, in_dim)
 
@@ -108,70 +145,82 @@ class DCFMDecoder(nn.Module):
     """Velocity network v_theta(a_t, t, c) -> (B, Tp, A), base and arm dims placed by the action layout."""
 
     def __init__(self, layout: ActionLayout, horizon: int, dim: int = 256, heads: int = 8, blocks: int = 4,
-                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True, global_cond: bool = False):
+                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True, global_cond: bool = False,
+                 adaln: bool = False):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"decoder mode must be one of {MODES}, got {mode!r}")
-        self.layout, self.mode, self.stop_gradient, self.dim = layout, mode, stop_gradient, dim
+        self.layout, self.mode, self.stop_gradient, self.dim, self.adaln = layout, mode, stop_gradient, dim, adaln
         self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
-        self.global_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim)) if global_cond else None
+        wants_glob = global_cond or adaln
+        self.global_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim)) if wants_glob else None
         if mode == "shared":
-            self.shared = Branch(layout.dim, dim, heads, blocks, horizon, trend=False, exchange=False)
+            self.shared = Branch(layout.dim, dim, heads, blocks, horizon, trend=False, exchange=False, adaln=adaln)
             return
         exchange = mode in ("dcfm", "unidirectional")
-        self.base = Branch(len(layout.base), dim, heads, blocks, horizon, trend_token, exchange and mode == "dcfm")
-        self.arm = Branch(len(layout.arm), dim, heads, blocks, horizon, trend_token, exchange)
+        self.base = Branch(len(layout.base), dim, heads, blocks, horizon, trend_token, exchange and mode == "dcfm",
+                           adaln)
+        self.arm = Branch(len(layout.arm), dim, heads, blocks, horizon, trend_token, exchange, adaln)
 
     def branches(self) -> list[Branch]:
         return [self.shared] if self.mode == "shared" else [self.base, self.arm]
 
-    def prepare(self, cond: torch.Tensor, cond_mask: torch.Tensor) -> dict:
-        """Per-block keys/values of the conditioning; the sampler computes them once per chunk, not per step."""
-        kv = {id(b): [project_kv(blk.cross_attn, cond) for blk in b.blocks] for b in self.branches()}
-        return {"cond": cond, "mask": cond_mask, "kv": kv}
+    def prepare(self, cond: torch.Tensor, cond_mask: torch.Tensor, repeats: int = 1) -> dict:
+        """Per-block keys/values of the conditioning, computed once per chunk (the sampler) or once per encoded
+        observation and shared by ``repeats`` consecutive flow samples of it (training)."""
+        rep = (lambda x: x.repeat_interleave(repeats, dim=0)) if repeats > 1 else (lambda x: x)
+        kv = {id(b): [tuple(map(rep, kv)) for kv in project_kv_blocks([blk.cross_attn for blk in b.blocks], cond)]
+              for b in self.branches()}
+        return {"cond": rep(cond), "mask": rep(cond_mask), "kv": kv}
 
     def forward(self, a_t, t, cond, cond_mask, ctx: dict | None = None, glob: torch.Tensor | None = None):
         ctx = ctx if ctx is not None else self.prepare(cond, cond_mask)
         temb = self.time_mlp(time_embedding(t, self.dim))
         if (glob is None) != (self.global_mlp is None):
-            raise ValueError("DCFMDecoder: pass glob exactly when built with global_cond=True "
-                             f"(global_cond={self.global_mlp is not None}, glob given={glob is not None})")
+            raise ValueError("DCFMDecoder: pass glob exactly when built with global_cond=True or adaln=True "
+                             f"(global_cond/adaln={self.global_mlp is not None}, glob given={glob is not None})")
         if glob is not None:
             temb = temb + self.global_mlp(glob)
+        cvec = temb if self.adaln else None
+        temb = temb.new_zeros(temb.shape) if self.adaln else temb  # adaLN: time reaches the blocks, not the tokens
         if self.mode == "shared":
             x = self.shared.start(a_t, temb)
             for blk, kv in zip(self.shared.blocks, ctx["kv"][id(self.shared)]):
-                x = blk.ff(blk.attend(x, kv, cond_mask))
+                mod = blk.modulation(cvec)
+                x = blk.ff(blk.attend(x, kv, ctx["mask"], mod), mod)
             return self.shared.finish(x)
         xb = self.base.start(a_t[..., list(self.layout.base)], temb)
         xa = self.arm.start(a_t[..., list(self.layout.arm)], temb)
         if self.mode == "sequential":
-            xb, xa = self._sequential(xb, xa, ctx)
+            xb, xa = self._sequential(xb, xa, ctx, cvec)
         else:
-            xb, xa = self._parallel(xb, xa, ctx)
+            xb, xa = self._parallel(xb, xa, ctx, cvec)
         v = a_t.new_zeros(a_t.shape)
         v[..., list(self.layout.base)] = self.base.finish(xb)
         v[..., list(self.layout.arm)] = self.arm.finish(xa)
         return v
 
-    def _parallel(self, xb, xa, ctx):
+    def _parallel(self, xb, xa, ctx, cvec):
         kv_b, kv_a, mask = ctx["kv"][id(self.base)], ctx["kv"][id(self.arm)], ctx["mask"]
         for bb, ab, kb, ka in zip(self.base.blocks, self.arm.blocks, kv_b, kv_a):
-            xb, xa = bb.attend(xb, kb, mask), ab.attend(xa, ka, mask)
+            mb, ma = bb.modulation(cvec), ab.modulation(cvec)
+            xb, xa = bb.attend(xb, kb, mask, mb), ab.attend(xa, ka, mask, ma)
             from_base, from_arm = self.base.summary(xb), self.arm.summary(xa)
             if self.stop_gradient:  # forward information only: no gradient from one branch's loss into the other
                 from_base, from_arm = from_base.detach(), from_arm.detach()
             new_xa = ab.exchange(xa, from_base)
             new_xb = bb.exchange(xb, from_arm) if self.mode == "dcfm" else xb
-            xb, xa = bb.ff(new_xb), ab.ff(new_xa)
+            xb, xa = bb.ff(new_xb, mb), ab.ff(new_xa, ma)
         return xb, xa
 
-    def _sequential(self, xb, xa, ctx):
+    def _sequential(self, xb, xa, ctx, cvec):
         for blk, kv in zip(self.base.blocks, ctx["kv"][id(self.base)]):
-            xb = blk.ff(blk.attend(xb, kv, ctx["mask"]))
+            mod = blk.modulation(cvec)
+            xb = blk.ff(blk.attend(xb, kv, ctx["mask"], mod), mod)
         base_out = self.base.norm(self.base.actions(xb))  # the arm decoder reads the finished base decoding
         memory = torch.cat([ctx["cond"], base_out], dim=1)
         mask = torch.cat([ctx["mask"], ctx["mask"].new_ones(base_out.shape[:2])], dim=1)
         for blk in self.arm.blocks:
-            xa = blk.ff(blk.attend(xa, project_kv(blk.cross_attn, memory), mask))
+            mod = blk.modulation(cvec)
+            xa = blk.ff(blk.attend(xa, project_kv(blk.cross_attn, memory), mask, mod), mod)
         return xb, xa

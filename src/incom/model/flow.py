@@ -45,26 +45,38 @@ class FlowHead(nn.Module):
     the clean chunk a1 (x-prediction), trained by MSE to a1; the sampler turns it into v = (a1_hat - a_t) / (1 - t).
     Same path and sampler, the loss re-weighted by (1 - t)^2: the mean is learnt at regression speed.
 
+    ``samples``: (t, noise) draws per encoded observation in training; they share the conditioning (and DCFM's
+    keys/values), so the encoder's cost is paid once for several flow-loss terms.
+
     ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate from
     the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
     """
 
     def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10, temperature: float = 1.0,
-                 prediction: str = "velocity"):
+                 prediction: str = "velocity", samples: int = 1):
         super().__init__()
         if temperature < 0:
             raise ValueError(f"flow temperature must be >= 0, got {temperature}")
+        if samples < 1:
+            raise ValueError(f"flow samples per observation must be >= 1, got {samples}")
         if prediction not in PREDICTIONS:
             raise ValueError(f"flow prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.net, self.layout, self.horizon, self.steps, self.temperature = net, layout, horizon, steps, temperature
-        self.prediction = prediction
+        self.prediction, self.samples = prediction, samples
 
     def loss(self, cond, cond_mask, actions, action_mask=None, generator=None, glob=None):
+        k = self.samples
+        rep = (lambda x: x if x is None or k == 1 else x.repeat_interleave(k, dim=0))
+        actions, action_mask, kw = rep(actions), rep(action_mask), glob_kwargs(rep(glob))
+        if hasattr(self.net, "prepare"):
+            kw["ctx"] = self.net.prepare(cond, cond_mask, repeats=k)
+        else:
+            cond, cond_mask = rep(cond), rep(cond_mask)
         B = actions.shape[0]
         a0 = torch.randn(actions.shape, generator=generator, device=actions.device)
         t = torch.rand(B, generator=generator, device=actions.device)
         a_t, u = flow_path(a0, actions, t)
-        out = self.net(a_t, t, cond, cond_mask, **glob_kwargs(glob))
+        out = self.net(a_t, t, cond, cond_mask, **kw)
         loss, parts = branch_mse(out, u if self.prediction == "velocity" else actions, self.layout, action_mask)
         return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
 

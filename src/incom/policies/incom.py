@@ -64,6 +64,10 @@ class InComConfig(PolicyConfig):
     trend_token: bool = True
     # The decoder also reads the proprio embedding as a global vector (DCFMDecoder docstring); False = token only.
     global_cond: bool = False
+    # Every DCFM block modulated (adaLN-Zero) by flow time + the proprio and intent embeddings (DCFMDecoder docstring);
+    # the dense head adds the same vector to its queries.
+    adaln: bool = False
+    flow_samples: int = 1  # (t, noise) draws per encoded observation in training (FlowHead docstring)
     flow_steps: int = 10
     # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (plain
     # flow-matching sampling; the paper says nothing else) by default; the CPU quick start uses 0.
@@ -132,11 +136,14 @@ class InComPolicy(Policy):
         self.proprio_in = nn.Linear(c.proprio_dim if c.proprio_dims is None else len(c.proprio_dims), D)
         self.history_in = nn.Linear(c.action_dim, D) if c.history_tokens else None
         if c.decoder == "dense":
-            self.head = DenseHead(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, c.global_cond)
+            self.head = DenseHead(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks,
+                                  c.global_cond or c.adaln)
         else:
             net = DCFMDecoder(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, mode=c.decoder,
-                              stop_gradient=c.stop_gradient, trend_token=c.trend_token, global_cond=c.global_cond)
-            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature, c.flow_prediction)
+                              stop_gradient=c.stop_gradient, trend_token=c.trend_token, global_cond=c.global_cond,
+                              adaln=c.adaln)
+            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature, c.flow_prediction,
+                                 c.flow_samples)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
@@ -192,7 +199,7 @@ class InComPolicy(Policy):
             extra_mask.append(norm["history_mask"])
         cond = torch.cat(tokens + extra, dim=1)
         cond_mask = torch.cat(masks + extra_mask, dim=1)
-        glob = proprio if self.config.global_cond else None
+        glob = proprio + h if self.config.adaln else (proprio if self.config.global_cond else None)
         return {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
                 "attn": attn}
 
