@@ -68,17 +68,19 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     while not success and step < max_steps:
         if video_dir is not None:
             frames.append(np.asarray(obs["images"])[head].transpose(1, 2, 0))
-        batch = obs_to_batch(obs, history, policy.device)
         if temporal_ensemble:
-            action = policy.select_action(batch)[0].cpu().numpy()
+            action = policy.select_action(obs_to_batch(obs, history, policy.device))[0].cpu().numpy()
             w_chunk = getattr(policy, "last_scale_weights", None)
         else:
             if not queue:
-                chunk = policy.predict_action_chunk(batch, generator=gen)[0].cpu().numpy()
+                chunk = policy.predict_action_chunk(obs_to_batch(obs, history, policy.device),
+                                                    generator=gen)[0].cpu().numpy()
                 queue, w_chunk = list(chunk[:execute]), getattr(policy, "last_scale_weights", None)
                 replans.append(step)
             action = queue.pop(0)
-        obs, _, terminated, truncated, info = env.step(action)
+        # Between re-plans no one reads the observation, so the cameras are not rendered (physics still steps).
+        observe = temporal_ensemble or video_dir is not None or not queue
+        obs, _, terminated, truncated, info = step_env(env, action, observe)
         history.extend(action)
         actions.append(action)
         if w_chunk is not None:
@@ -93,6 +95,13 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     if video_dir is not None and frames:
         record["video"] = str(write_video(frames, Path(video_dir) / f"{task}_s{seed}_e{episode:04d}.mp4"))
     return record
+
+
+def step_env(env, action, observe: bool):
+    """``env.step``; blind (no observation) only where the env offers it (``IncomEnv``; fakes and others observe)."""
+    if observe or not getattr(env, "blind_steps", False):
+        return env.step(action)
+    return env.step(action, observe=False)
 
 
 def write_video(frames: list[np.ndarray], path: Path, fps: int = 20) -> Path:

@@ -175,3 +175,23 @@ def test_perturbed_collection_labels_with_the_expert_and_keeps_what_ran(lite_env
 
 def _read(node, t):
     return {k: _read(node[k], t) for k in node} if isinstance(node, h5py.Group) else node[t]
+
+
+@pytest.mark.sim
+def test_blind_steps_reach_the_same_state_as_observed_ones(lite_env):
+    """Skipping the cameras between re-plans changes nothing physical: same qpos, success and elapsed steps."""
+    env = lite_env("close")
+    actions = np.random.default_rng(5).uniform(-1, 1, (6, 13))
+
+    def run(blind):
+        env.reset(seed=3)
+        for i, a in enumerate(actions):
+            obs, reward, term, trunc, info = env.step(a, observe=not (blind and i < 5))
+            if blind and i < 5:
+                assert obs is None and reward == 0.0 and not trunc
+        return obs, info, int(env.unwrapped.elapsed_steps[0])
+
+    seen, blind = run(False), run(True)
+    np.testing.assert_array_equal(seen[0]["proprio"][:15], blind[0]["proprio"][:15])  # qpos
+    np.testing.assert_allclose(seen[0]["proprio"], blind[0]["proprio"], atol=1e-6)
+    assert seen[1]["success"] == blind[1]["success"] and seen[2] == blind[2] == 6

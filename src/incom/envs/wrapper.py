@@ -22,6 +22,7 @@ class IncomEnv:
     """
 
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
+    blind_steps = True  # step(action, observe=False) skips rendering (evaluate.step_env)
 
     def __init__(self, env, *, n_points: int = 1024, render: bool = True, max_episode_steps: int = 200):
         self.env = env
@@ -66,16 +67,28 @@ class IncomEnv:
         self._proprio_dim = obs["proprio"].shape[0]
         return obs, self._info(info)
 
-    def step(self, action):
+    def step(self, action, observe: bool = True):
+        """``observe=False``: physics and task state only, no camera rendering or point fusion (the control ticks
+        between re-plans, whose observation nobody reads); ``obs`` is then None and ``reward`` 0."""
         a = np.asarray(action, dtype=np.float32)
         if a.shape != (ACTION_DIM,):
             raise ValueError(f"action has shape {a.shape}, expected ({ACTION_DIM},) Fetch pd_joint_delta_pos")
         if not np.isfinite(a).all():
             raise ValueError("action contains NaN or Inf")
+        if not observe:
+            return self._step_blind(np.clip(a, -1.0, 1.0))
         raw, reward, terminated, truncated, info = self.env.step(np.clip(a, -1.0, 1.0))
         return (self.convert(raw), float(_to_numpy(reward).reshape(-1)[0]),
                 bool(_to_numpy(terminated).reshape(-1)[0]), bool(_to_numpy(truncated).reshape(-1)[0]),
                 self._info(info))
+
+    def _step_blind(self, a: np.ndarray):
+        # ManiSkill's BaseEnv.step without get_obs/get_reward: the same control and simulation steps, then info.
+        u = self.unwrapped
+        u._step_action(a)
+        u._elapsed_steps += 1
+        info = self._info(u.get_info())
+        return None, 0.0, bool(info["success"] or info.get("fail", False)), False, info
 
     @staticmethod
     def _info(info: dict) -> dict:
