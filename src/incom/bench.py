@@ -48,6 +48,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ts.add_argument("--batch-size", type=int, default=16)
     ts.add_argument("--data", help="demo folder: time its batches through a DataLoader (default: synthetic)")
     ts.add_argument("--num-workers", type=int, default=0, help="DataLoader workers with --data")
+    ts.add_argument("--after-epoch", action="store_true",
+                    help="with --data: draw one epoch of batches before timing (the steady state of a run, whose "
+                         "sample cache is warm after its first epoch)")
     ts.add_argument("--repeats", type=int, default=10)
     ts.add_argument("--warmup", type=int, default=2)
     ts.add_argument("--threads", type=int, default=2)
@@ -245,6 +248,10 @@ def _batches(policy, dataset, args):
 
     sampler = ResumableBatchSampler(len(dataset), args.batch_size, seed=0)  # endless, as incom train's
     loader = iter(DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers))
+    if args.after_epoch:
+        from tqdm import tqdm
+        for _ in tqdm(range(sampler.per_epoch), desc="first epoch (untimed)", leave=False):
+            next(loader)
     while True:
         t0 = time.perf_counter()
         batch = next(loader)
@@ -384,6 +391,7 @@ def train_step_main(args) -> int:
             steps.append({"loader_ms": loader_ms, **phases})
     result = {"command": " ".join(sys.argv), "policy": args.policy, "preset": args.preset, "set": args.set,
               "batch_size": args.batch_size, "data": args.data, "num_workers": args.num_workers,
+              "after_epoch": args.after_epoch,
               "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
               "torch": torch.__version__,
               "machine": {"processor": platform.processor(), "machine": platform.machine(),

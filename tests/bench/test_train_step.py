@@ -51,6 +51,13 @@ def test_data_loader(tmp_path, monkeypatch):
     result = run(tmp_path, "--policy", "test_mlp", "--data", str(demos))
     assert result["data"] == str(demos) and result["loader_ms"] > 0
     check_modules(result, "test_mlp")
+    calls = []
+    import incom.data
+    ds = incom.data.make_dataset([demos], make_policy("test_mlp", "tiny").config)
+    get = type(ds).__getitem__
+    monkeypatch.setattr(type(ds), "__getitem__", lambda self, i: calls.append(i) or get(self, i))
+    result = run(tmp_path, "--policy", "test_mlp", "--data", str(demos), "--after-epoch")
+    assert result["after_epoch"] and len(calls) >= len(ds) // 2 * 2 + 2  # an untimed epoch, then the timed step
 
 
 def test_profiled_step_keeps_numerics():

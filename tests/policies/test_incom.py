@@ -283,3 +283,11 @@ def test_adaln_and_several_flow_samples_train_and_round_trip(tmp_path):
     policy.save(tmp_path / "p")
     b = Policy.load(tmp_path / "p").predict_action_chunk(obs, generator=torch.Generator().manual_seed(0))
     assert torch.equal(a, b)
+
+
+def test_forward_runs_under_cpu_bf16_autocast():
+    """``incom train --mixed-precision bf16`` on a CPU: the sparse convs run in fp32, the rest in bf16."""
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        loss, _ = micro()(batch())
+    loss.backward()
+    assert torch.isfinite(loss)

@@ -195,9 +195,9 @@ class DCFMDecoder(nn.Module):
             xb, xa = self._sequential(xb, xa, ctx, cvec)
         else:
             xb, xa = self._parallel(xb, xa, ctx, cvec)
-        v = a_t.new_zeros(a_t.shape)
-        v[..., list(self.layout.base)] = self.base.finish(xb)
-        v[..., list(self.layout.arm)] = self.arm.finish(xa)
+        vb, va = self.base.finish(xb), self.arm.finish(xa)
+        v = vb.new_zeros(a_t.shape)  # vb's dtype: bf16 under autocast
+        v[..., list(self.layout.base)], v[..., list(self.layout.arm)] = vb, va
         return v
 
     def _parallel(self, xb, xa, ctx, cvec):

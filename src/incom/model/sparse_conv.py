@@ -193,6 +193,7 @@ class _SubmanifoldConvFn(torch.autograd.Function):
     """
 
     @staticmethod
+    @torch.amp.custom_fwd(device_type="cpu", cast_inputs=torch.float32)  # index_add_ needs one dtype; CPU autocast
     def forward(ctx, feats, weight, in_idx, out_idx, segments, centre):
         out = feats @ weight[centre]
         if segments:
