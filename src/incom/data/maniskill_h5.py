@@ -153,7 +153,7 @@ class ManiSkillH5Dataset(Dataset):
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
                  success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
-                 sample_cache_mb: float = 2048, default_root_pose: Sequence[float] | None = None):
+                 sample_cache_mb: float = 1024, default_root_pose: Sequence[float] | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
         if pad not in PAD_MODES:

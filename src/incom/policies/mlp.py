@@ -8,6 +8,7 @@ not a generative head: the floor should be the simplest policy that can solve a 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from dataclasses import dataclass
 
 import torch
@@ -32,7 +33,7 @@ class MLPConfig(PolicyConfig):
 
 def mlp(sizes: list[int]) -> nn.Sequential:
     mods: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+    for i, (a, b) in enumerate(itertools.pairwise(sizes)):
         mods += [nn.Linear(a, b)] + ([nn.GELU()] if i < len(sizes) - 2 else [])
     return nn.Sequential(*mods)
 

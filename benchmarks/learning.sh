@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Learning curves on `close` at the quick start's budget (benchmarks/results/learning.md): one training run per
+# (config, seed), two side by side at one thread each, checkpoints every 300 steps; then success on held-out env
+# seeds (evaluation seed 1 = env seeds 100000-100019) and the curve figure from held-out demos (seeds 10000+).
+# Usage: bash benchmarks/learning.sh CONFIG SEED [CONFIG SEED ...]; CONFIG is one of the names below.
+# Resumable: a finished run, evaluation or curve point is not redone.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${OUT:-runs/exp}
+DEMOS=${DEMOS:-runs/demos/close}
+HELDOUT=${HELDOUT:-runs/demos/close_heldout}
+INCOM=.venv/bin/incom
+export OMP_NUM_THREADS=1
+[ -d "$DEMOS" ] || $INCOM collect --task close --episodes 30 --out "$DEMOS" --workers 2
+[ -d "$HELDOUT" ] || $INCOM collect --task close --episodes 10 --seed 10000 --out "$HELDOUT" --workers 2
+
+config_args() {
+  case "$1" in
+    paper_cond) echo "--set adaln=false --set flow_samples=1" ;;  # the paper's conditioning: c by cross-attention
+    ada4) echo "--set adaln=true --set flow_samples=4" ;;
+    tiny) echo "" ;;  # the tiny preset's defaults
+    mlp) echo "--policy mlp" ;;
+    *) echo "unknown config $1" >&2; exit 2 ;;
+  esac
+}
+
+train() {  # config seed
+  local run="$OUT/$1_s$2" resume=""
+  [ -d "$run/checkpoints" ] && resume="--resume"
+  [ -f "$run/checkpoints/step_0001200/policy/config.json" ] && return 0
+  # shellcheck disable=SC2046
+  $INCOM train --data "$DEMOS" --preset tiny --out "$run" --steps 1200 --batch-size 16 --lr 3e-4 --warmup 100 \
+    --save-every 300 --keep 10 --num-workers 0 --seed "$2" --set flow_temperature=0 $(config_args "$1") $resume \
+    > "$run.log" 2>&1
+}
+
+pids=() runs=()
+declare -A groups
+while [ $# -ge 2 ]; do
+  train "$1" "$2" & pids+=($!)
+  runs+=("$1_s$2")
+  groups[$1]="${groups[$1]:+${groups[$1]},}$OUT/$1_s$2"
+  shift 2
+  if [ ${#pids[@]} -ge 2 ]; then wait "${pids[@]}"; pids=(); fi
+done
+[ ${#pids[@]} -gt 0 ] && wait "${pids[@]}"
+
+for r in "${runs[@]}"; do
+  [ -f "$OUT/$r/eval/close_seed1.json" ] && continue
+  OMP_NUM_THREADS=1 $INCOM eval --run "$OUT/$r" --task close --episodes 20 --seeds 1 --execute 4 --workers 2 \
+    --out "$OUT/$r/eval/close_seed1.json"
+done
+
+curves=()
+for c in "${!groups[@]}"; do curves+=(--curve "$c=${groups[$c]}"); done
+$INCOM plot learning-curve "${curves[@]}" --heldout "$HELDOUT" --samples 256 \
+  --out "${PLOT:-docs/plots/learning_curve_close.png}" --json "$OUT/learning_curve_close.json"
