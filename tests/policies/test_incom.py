@@ -182,14 +182,15 @@ def test_learns_an_action_that_depends_on_points_and_history(decoder):
 def test_global_cond_makes_the_chunk_depend_on_proprio_directly(decoder):
     b = batch()
     b.pop("actions")
-    policy = micro(global_cond=True, decoder=decoder, flow_temperature=0.0).eval()
+    policy = micro(global_cond=True, adaln=False, decoder=decoder, flow_temperature=0.0).eval()
     enc = policy.encode(b, policy._normalized(b))
     assert enc["glob"].shape == (2, 64)
     moved = dict(b, proprio=b["proprio"] + 1.0)
     assert not torch.allclose(policy.predict_action_chunk(b), policy.predict_action_chunk(moved))
-    loss, _ = micro(global_cond=True, decoder=decoder)(batch())
+    loss, _ = micro(global_cond=True, adaln=False, decoder=decoder)(batch())
     assert torch.isfinite(loss)
-    assert micro().encode(b, micro()._normalized(b))["glob"] is None
+    paper = micro(adaln=False)  # the paper's conditioning: c by cross-attention only
+    assert paper.encode(b, paper._normalized(b))["glob"] is None
 
 
 def test_sample_prediction_trains_and_predicts_and_bad_names_are_errors():
@@ -209,11 +210,12 @@ def test_without_intent_token_the_history_reaches_the_decoder_only_through_the_s
     kept, dropped = micro(), micro(intent_token=False)
     n_kept = kept.encode(b, kept._normalized(b))["cond"].shape[1]
     assert dropped.encode(b, dropped._normalized(b))["cond"].shape[1] == n_kept - 1
-    # With fixed weights nothing else carries the history, so the chunk cannot depend on it.
-    policy = micro(intent_token=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
+    # With fixed weights nothing else carries the history, so the chunk cannot depend on it (adaLN off: its
+    # zero-initialised gates would hide the dependence at initialisation).
+    policy = micro(intent_token=False, adaln=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
     other = dict(b, action_history=b["action_history"].flip(1) * -1)
     assert torch.equal(policy.predict_action_chunk(b), policy.predict_action_chunk(other))
-    with_token = micro(scale_weights="fixed_uniform", flow_temperature=0.0).eval()
+    with_token = micro(adaln=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
     assert not torch.allclose(with_token.predict_action_chunk(b), with_token.predict_action_chunk(other))
 
 
@@ -221,7 +223,7 @@ def test_proprio_dims_select_what_the_policy_reads(tmp_path):
     b = batch()
     b.pop("actions")
     keep = list(range(15)) + list(range(30, 37))  # Fetch: qpos and tcp pose, not qvel (15..29)
-    policy = micro(proprio_dims=keep, flow_temperature=0.0).eval()
+    policy = micro(proprio_dims=keep, adaln=False, flow_temperature=0.0).eval()  # zero gates hide inputs at init
     assert policy.config.proprio_dims == tuple(keep) and policy.proprio_in.in_features == len(keep)
     velocity, position = b["proprio"].clone(), b["proprio"].clone()
     velocity[:, 15:30] += 5.0

@@ -94,11 +94,12 @@ class InComConfig(PolicyConfig):
 
 PRESETS = {
     # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to preserve),
-    # levels = layers 2/3/4, 128-d model; ~1.4 s per batch-16 training step on one loaded core.
-    "tiny": dict(dim=128, decoder_heads=4, proprio_dim=37,
+    # levels = layers 2/3/4, 128-d model. Deviations for learning in a CPU budget (benchmarks/results/learning.md):
+    # adaLN conditioning of DCFM on proprio + intent, 4 flow draws per encoded observation, 32 voxel tokens a level.
+    "tiny": dict(dim=128, decoder_heads=4, proprio_dim=37, adaln=True, flow_samples=4,
                  vision=VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4), image_size=84,
                                      finetune="full"),
-                 points=PointsConfig(channels=(16, 32, 64), max_tokens=96, voxel_size=0.06)),
+                 points=PointsConfig(channels=(16, 32, 64), max_tokens=32, voxel_size=0.06)),
     # Paper App. "Policy Implementation Details": DINOv2-base + rsLoRA, 256-d, 4 blocks x 8 heads, H = Tp = 8.
     "paper": dict(dim=256, proprio_dim=37, vision=PAPER_VISION,
                   points=PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)),
@@ -199,9 +200,16 @@ class InComPolicy(Policy):
             extra_mask.append(norm["history_mask"])
         cond = torch.cat(tokens + extra, dim=1)
         cond_mask = torch.cat(masks + extra_mask, dim=1)
-        glob = proprio + h if self.config.adaln else (proprio if self.config.global_cond else None)
+        glob = self._global_vector(proprio, h)
         return {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
                 "attn": attn}
+
+    def _global_vector(self, proprio: torch.Tensor, h: torch.Tensor) -> torch.Tensor | None:
+        """What DCFM reads besides c: adaLN's proprio (+ h_t unless ``intent_token=False``), global_cond's proprio."""
+        c = self.config
+        if c.adaln:
+            return proprio + h if c.intent_token else proprio
+        return proprio if c.global_cond else None
 
     def _level_weights(self, logits: torch.Tensor) -> torch.Tensor:
         mode = self.config.scale_weights
