@@ -18,13 +18,13 @@ export OMP_NUM_THREADS=1
 [ -d "$DEMOS" ] || $INCOM collect --task "$TASK" --episodes "$N_DEMOS" --out "$DEMOS" --workers 2
 [ -d "$HELDOUT" ] || $INCOM collect --task "$TASK" --episodes 10 --seed 10000 --out "$HELDOUT" --workers 2
 
-config_args() {
+config_args() {  # the tiny preset before session 6 = paper_cond: no adaLN, 1 flow draw, 96 voxel tokens a level
   case "$1" in
-    paper_cond) echo "--set adaln=false --set flow_samples=1" ;;  # the paper's conditioning: c by cross-attention
-    ada4) echo "--set adaln=true --set flow_samples=4" ;;  # + adaLN conditioning, 4 flow draws per observation
-    ada4_tok32) echo "--set adaln=true --set flow_samples=4 --set points.max_tokens=32" ;;  # + fewer voxel tokens
-    ada4_hist) echo "--set adaln=true --set flow_samples=4 --set history_tokens=true" ;;  # + raw history in c
-    tiny) echo "" ;;  # the tiny preset's defaults
+    paper_cond) echo "--set adaln=false --set flow_samples=1 --set points.max_tokens=96" ;;  # c by cross-attention
+    ada4) echo "--set points.max_tokens=96" ;;  # + adaLN conditioning, 4 flow draws per observation
+    ada4_hist) echo "--set points.max_tokens=96 --set history_tokens=true" ;;  # + the raw history in c
+    ada4_tok32) echo "" ;;  # + 32 voxel tokens a level: today's tiny preset
+    ada4_tok32_lr1e-3) echo "--lr 1e-3" ;;
     mlp) echo "--policy mlp" ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac

@@ -40,15 +40,15 @@ def run_rows(run: Path) -> list[str]:
     mse = ", ".join(f"{p['step'] * cfg['batch_size']}: {p['mse']:.4f}" for p in curve_points(run)) or "—"
     evals = "; ".join(f"{name}: {success_cell(r)}" for name, r in evaluations(run)) or "—"
     sets = " ".join(f"`{s}`" for s in cfg.get("set", []) if not s.startswith("flow_temperature")) or "—"
-    return [f"| {run.name} | {cfg['policy']} | {sets} | {cfg['seed']} | {mse} | {evals} |"]
+    return [f"| {run.name} | {cfg['policy']} | {sets} | {cfg['lr']:g} | {cfg['steps']} | {cfg['seed']} | {mse} | {evals} |"]
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("runs", nargs="+", type=Path)
     args = p.parse_args(argv)
-    print("| run | policy | overrides | seed | held-out MSE by training samples | success |")
-    print("|---|---|---|---|---|---|")
+    print("| run | policy | overrides | lr | steps | seed | held-out MSE by training samples | success |")
+    print("|---|---|---|---|---|---|---|---|")
     for run in args.runs:
         for row in run_rows(run):
             print(row)

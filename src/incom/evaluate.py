@@ -4,7 +4,8 @@ the Tp-step chunk (``--execute`` actions run before re-planning; default: the wh
 
 Success is "success once": an episode succeeds if ``info["success"]`` is true at any step, and it ends there
 (MS-HAB's subtask metric; nothing after the first success can change it). Episode ``i`` of seed ``s`` resets
-the env with seed ``s * 100000 + i``; the policy's sampling generator uses the same seed.
+the env with seed ``s * 100000 + i``; the policy's sampling generator uses the same seed. Control ticks between
+re-plans step the physics without rendering the cameras (nothing reads those observations).
 """
 
 from __future__ import annotations

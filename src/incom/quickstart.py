@@ -2,8 +2,9 @@
 
 Every stage is the public CLI command a user would type (printed before it runs), so the quick start is also a
 worked example. Re-running resumes: collection and training pick up where they stopped.
-Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16) because a few
-thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps. The policy samples with
+Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16, 2400 steps) because a
+few thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps; lr 1e-3 fitted the demos better
+and did worse in closed loop (benchmarks/results/learning.md). The policy samples with
 ``flow_temperature=0`` (deterministic chunks): 7 successes in 30 episodes against 3 with the sampled noise, same
 three checkpoints and scenes (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off: it did worse.
 """
@@ -22,7 +23,7 @@ from incom.cli import main as cli
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
-    p.add_argument("--steps", type=int, default=1200, help="training steps")
+    p.add_argument("--steps", type=int, default=2400, help="training steps")
     p.add_argument("--perturb", type=float, default=0.0, help="collect --perturb: DART base bursts (0 = clean demos)")
     p.add_argument("--flow-temperature", type=float, default=0.0, help="initial-noise scale of the flow sampler")
     p.add_argument("--batch-size", type=int, default=16)
