@@ -147,7 +147,9 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     # Slow steps leave time to kill between the step-8 checkpoint and the end.
     proc = _train(killed, data, "--set", "sleep_s=0.25", wait=False)
     deadline = time.time() + 300  # generous: interpreter start-up is slow on a loaded 2-core box
-    while not (killed / "checkpoints" / "step_0000008").is_dir():
+    # Wait until `last` names step 8: its dir appears just before `last` is rewritten, and a kill in between is
+    # a (correct) resume from step 4, not the case this test checks.
+    while getattr(ck.latest_checkpoint(killed), "name", None) != "step_0000008":
         assert proc.poll() is None and time.time() < deadline, "run ended before the step-8 checkpoint"
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
