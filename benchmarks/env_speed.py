@@ -1,6 +1,7 @@
 """HAB-lite benchmarks: env steps/s with both cameras, expert success over N seeds, seconds per collected demo.
 
     python benchmarks/env_speed.py speed   [--steps 200]          -> benchmarks/results/env_speed.md
+    python benchmarks/env_speed.py rollout [--execute 4] [--camera-size 84]   -> appended to env_speed.md
     python benchmarks/env_speed.py experts [--seeds 50]            -> benchmarks/results/experts.md
     python benchmarks/env_speed.py collect [--episodes 3]          -> appended to env_speed.md
     python benchmarks/env_speed.py views                           -> docs/<task>_head.png
@@ -20,6 +21,13 @@ import numpy as np
 from tqdm import tqdm
 
 RESULTS = Path(__file__).parent / "results"
+
+
+def commit() -> str:
+    import subprocess
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=RESULTS,
+                         check=False)
+    return out.stdout.strip() or "unknown"
 
 
 def machine() -> str:
@@ -47,6 +55,29 @@ def speed(args) -> str:
     # CPU time (all threads) per step is less sensitive than wall time to other jobs sharing the cores
     return (f"| {mode} | {n / dt:.1f} steps/s | {1000 * dt / n:.0f} ms/step wall, {1000 * cpu / n:.0f} ms/step CPU "
             f"| create+first reset {start:.1f} s | {machine()} |")
+
+
+def rollout_speed(args) -> str:
+    """Policy-steps/s of an evaluation-style rollout: an observation (both cameras + fusion) every ``--execute``
+    steps, blind physics steps in between (``IncomEnv.step(observe=False)``); the expert stands in for a policy."""
+    import incom.envs as E
+    from incom.envs.experts import Expert
+
+    env = E.make("pick", camera_size=args.camera_size)
+    env.reset(seed=0)
+    expert, n, t0, c0 = Expert(env.unwrapped), 0, time.perf_counter(), time.process_time()
+    for _ in tqdm(range(args.steps), desc=f"execute {args.execute}"):
+        _, _, term, trunc, _ = env.step(expert.act(), observe=(n + 1) % args.execute == 0)
+        n += 1
+        if term or trunc:
+            env.reset(seed=n)
+            expert = Expert(env.unwrapped)
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    env.close()
+    size = args.camera_size or 128
+    return (f"| rollout, observe every {args.execute} steps, head+hand RGB-D {size}x{size} + fused points | "
+            f"{n / dt:.1f} policy-steps/s | {1000 * dt / n:.0f} ms/step wall, {1000 * cpu / n:.0f} ms/step CPU "
+            f"| LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'default')} | {machine()} |")
 
 
 def experts(args) -> str:
@@ -111,20 +142,24 @@ def views(args) -> str:
 
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("what", choices=["speed", "experts", "collect", "views"])
+    p.add_argument("what", choices=["speed", "rollout", "experts", "collect", "views"])
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--seeds", type=int, default=50)
     p.add_argument("--episodes", type=int, default=3)
     p.add_argument("--state-only", action="store_true")
+    p.add_argument("--execute", type=int, default=4, help="rollout: observe every N steps")
+    p.add_argument("--camera-size", type=int, default=None, help="rollout: render cameras at S x S")
     p.add_argument("--tasks", nargs="+", default=["pick", "place", "open", "close"])
     args = p.parse_args()
-    text = {"speed": speed, "experts": experts, "collect": collect, "views": views}[args.what](args)
+    text = {"speed": speed, "rollout": rollout_speed, "experts": experts, "collect": collect,
+            "views": views}[args.what](args)
     print(text)
     if args.what == "views":
         return 0
     name = "experts.md" if args.what == "experts" else "env_speed.md"
     with open(RESULTS / name, "a") as f:
-        f.write(f"\n<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}: python {' '.join(sys.argv)} -->\n"
+        f.write(f"\n<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit()}: "
+                f"python {' '.join(sys.argv)} -->\n"
                 f"{text}\n")
     return 0
 

@@ -29,7 +29,7 @@ def evaluations(run: Path) -> list[tuple[str, dict]]:
 
 def success_cell(result: dict) -> str:
     eps = result["episodes"]
-    ok = [e["steps"] for e in eps if e["success"]]
+    ok = [e.get("success_step") or e["steps"] for e in eps if e["success"]]  # older results stopped there
     median = f", median {statistics.median(ok):.0f} steps" if ok else ""
     overrides = f" `{' '.join(result['overrides'])}`" if result.get("overrides") else ""
     return f"{len(ok)}/{len(eps)} (env seeds {eps[0]['env_seed']}–{eps[-1]['env_seed']}{median}){overrides}"

@@ -43,9 +43,8 @@ class ZerosPolicy(Policy):
     def forward(self, batch):
         raise NotImplementedError("benchmark stand-in: inference only")
 
-    def predict_action_chunk(self, obs, generator=None):
-        B = self.validate(obs)
-        return torch.zeros(B, self.config.horizon, self.config.action_dim)
+    def _predict_chunk(self, obs, generator=None):
+        return torch.zeros(len(obs["proprio"]), self.config.horizon, self.config.action_dim)
 
 
 def make_obs(img: int, n_points: int, S: int) -> dict:

@@ -1,6 +1,8 @@
 """The batch schema every policy, dataset, env wrapper and the server share, and its validation.
 
 A batch is a plain ``dict[str, torch.Tensor]`` (LeRobot style) in robot units; policies normalise inside.
+Which fields a policy requires is its ``BatchSpec`` (``PolicyConfig.batch_spec``); "optional" below means
+"unless the spec needs it". Fields a policy does not need are still checked when present.
 
 =================  ==================  ========  =============================================
 key                shape               dtype     meaning
@@ -9,20 +11,23 @@ point_cloud        (B, N, 3)           float     points in the robot base frame,
 point_rgb          (B, N, 3)           float     optional colours in [0, 1]
 point_mask         (B, N)              bool      optional, True = real point (False = padding)
 images             (B, V, 3, H, W)     uint8     V camera views, in ``spec.cameras`` order
-depth              (B, V, H, W)        float     optional, metres, 0 = invalid
-intrinsics         (B, V, 3, 3)        float     optional, pinhole K for the H x W images
-cam_to_base        (B, V, 4, 4)        float     optional, camera (OpenCV convention) to base frame
+depth              (B, V, H, W)        float     optional, metres >= 0, 0 = invalid
+intrinsics         (B, V, 3, 3)        float     optional, pinhole K for the H x W images (fx, fy > 0)
+cam_to_base        (B, V, 4, 4)        float     optional, camera (OpenCV convention) to base frame, rigid
 proprio            (B, S)              float     proprioception
 action_history     (B, H, A)           float     the last H executed actions, oldest first
 history_mask       (B, H)              bool      optional, True = real past action
 actions            (B, Tp, A)          float     training target only
 action_mask        (B, Tp)             bool      optional, True = real future action (False = padding)
 =================  ==================  ========  =============================================
+
+Every float field is finite with ``|x| <= MAX_ABS``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NoReturn
 
 import torch
 
@@ -32,11 +37,25 @@ OBS_KEYS = ("point_cloud", "point_rgb", "point_mask", "images", "depth", "intrin
             "proprio", "action_history", "history_mask")
 TARGET_KEYS = ("actions", "action_mask")
 BOOL_KEYS = ("point_mask", "history_mask", "action_mask")
+FLOAT_KEYS = ("point_cloud", "point_rgb", "depth", "intrinsics", "cam_to_base", "proprio", "action_history",
+              "actions")
+GEOMETRY_KEYS = ("intrinsics", "cam_to_base")
+# Robot units (metres, radians, pixels) never come near 1e6; beyond it float32 squares and norms overflow.
+MAX_ABS = 1e6
+DEFAULT_POINTS = 1024  # the cloud size pipelines fuse for a policy that fixes none
+ROTATION_TOL = 1e-2  # calibrations written to a few decimals pass; scaled or sheared matrices do not
 
 
 @dataclass(frozen=True)
 class BatchSpec:
-    """What a policy expects; ``None`` means "any size"."""
+    """The input contract of one policy: what it requires, at which sizes.
+
+    ``needs_*`` name required fields (``needs_camera_geometry``: intrinsics + cam_to_base); the defaults
+    are a plain ``PolicyConfig``'s (points + images). ``image_size`` / ``n_points`` are the sizes datasets,
+    the evaluator and the server produce (``None``: the policy reads no such input, or takes any size);
+    validation does not enforce them, since policies resize images and take any point count.
+    ``proprio_dim`` ``None`` means "any size".
+    """
 
     action_dim: int
     horizon: int
@@ -44,71 +63,163 @@ class BatchSpec:
     proprio_dim: int | None = None
     cameras: tuple[str, ...] = ()
     needs_points: bool = True
+    needs_point_rgb: bool = False
     needs_images: bool = True
+    needs_depth: bool = False
+    needs_camera_geometry: bool = False
+    image_size: int | None = None
+    n_points: int | None = None
+
+    def __post_init__(self):
+        for name in ("image_size", "n_points"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, int) or value < 1):
+                raise ValueError(f"BatchSpec.{name} must be a positive int or None, got {value!r}")
+
+    @property
+    def required(self) -> tuple[str, ...]:
+        """The observation fields a batch must carry."""
+        flags = (("point_cloud", self.needs_points), ("point_rgb", self.needs_point_rgb),
+                 ("images", self.needs_images), ("depth", self.needs_depth),
+                 *((k, self.needs_camera_geometry) for k in GEOMETRY_KEYS))
+        return ("proprio", "action_history", *(k for k, need in flags if need))
+
+    @property
+    def cloud_points(self) -> int:
+        """Points per cloud a data pipeline fuses: ``n_points``, else ``DEFAULT_POINTS``."""
+        return DEFAULT_POINTS if self.n_points is None else self.n_points
+
+
+def _fail(key: str, what: str) -> NoReturn:
+    raise ValueError(f"batch[{key!r}] {what}")
 
 
 def _check_shape(key: str, t: torch.Tensor, expect: tuple) -> None:
     ok = t.dim() == len(expect) and all(e is None or s == e for s, e in zip(t.shape, expect))
     if not ok:
         want = "(" + ", ".join("*" if e is None else str(e) for e in expect) + ")"
-        raise ValueError(f"batch[{key!r}] has shape {tuple(t.shape)}, expected {want}")
+        _fail(key, f"has shape {tuple(t.shape)}, expected {want}")
 
 
-def _check_finite(key: str, t: torch.Tensor) -> None:
-    if t.is_floating_point() and not torch.isfinite(t).all():
-        raise ValueError(f"batch[{key!r}] contains NaN or Inf")
+def _check_dtype(key: str, t: torch.Tensor) -> None:
+    if key in FLOAT_KEYS and not t.is_floating_point():
+        _fail(key, f"must be a floating-point tensor, got {t.dtype}")
+    if key in BOOL_KEYS and t.dtype != torch.bool:
+        _fail(key, f"must be bool, got {t.dtype}")
+    if key == "images" and t.dtype != torch.uint8:
+        _fail(key, f"must be uint8 (0-255), got {t.dtype}")
+
+
+def _check_magnitude(key: str, t: torch.Tensor) -> None:
+    if not torch.isfinite(t).all():
+        _fail(key, "contains NaN or Inf")
+    if t.numel() and t.abs().max() > MAX_ABS:
+        _fail(key, f"has values up to {t.abs().max().item():.3g}; robot units stay within {MAX_ABS:g}")
+
+
+def _check_focal(t: torch.Tensor) -> None:
+    if ((t[..., 0, 0] <= 0) | (t[..., 1, 1] <= 0)).any():
+        _fail("intrinsics", "must have focal lengths fx, fy > 0 (pinhole K in pixels)")
+
+
+def _check_rigid(t: torch.Tensor) -> None:
+    """A rigid transform: last row 0 0 0 1 and a proper rotation (orthonormal, det +1) in the top-left 3x3."""
+    if not t.numel():
+        return
+    last = t[..., 3, :].double()
+    if (last - last.new_tensor([0.0, 0.0, 0.0, 1.0])).abs().max() > 1e-6:
+        _fail("cam_to_base", "must have last row 0 0 0 1 (a rigid camera-to-base transform)")
+    R = t[..., :3, :3].double()
+    off = (R.transpose(-1, -2) @ R - torch.eye(3, dtype=R.dtype)).abs().max()
+    if off > ROTATION_TOL or (torch.linalg.det(R) <= 0).any():
+        _fail("cam_to_base", "must hold a rotation (orthonormal, det +1) in its top-left 3x3")
+
+
+def _check_depth(t: torch.Tensor) -> None:
+    if (t < 0).any():
+        _fail("depth", "has negative values (metres, 0 = invalid)")
+
+
+def _check_rgb(t: torch.Tensor) -> None:
+    if t.numel() and (t.min() < 0 or t.max() > 1):
+        _fail("point_rgb", f"must be in [0, 1], got [{t.min().item():.3g}, {t.max().item():.3g}] (not 0-255)")
+
+
+def _check_image_size(t: torch.Tensor) -> None:
+    if 0 in t.shape[-2:]:
+        _fail("images", f"has an empty image size {tuple(t.shape[-2:])}")
+
+
+# Range rules of single fields, run after the dtype and shape checks.
+_VALUE_RULES = {"intrinsics": _check_focal, "cam_to_base": _check_rigid, "depth": _check_depth,
+                "point_rgb": _check_rgb, "images": _check_image_size}
+
+
+def _batch_size(batch: Batch) -> int:
+    proprio = batch["proprio"]
+    if proprio.dim() != 2:
+        _fail("proprio", f"has shape {tuple(proprio.shape)}, expected (B, S)")
+    if proprio.shape[0] == 0:
+        raise ValueError("batch is empty (batch size 0)")
+    return proprio.shape[0]
+
+
+def _expected_shapes(batch: Batch, spec: BatchSpec, B: int) -> dict[str, tuple]:
+    """Shape per key; per-point and per-view sizes follow ``point_cloud`` / ``images`` when present."""
+    A, H, Tp, V = spec.action_dim, spec.history, spec.horizon, len(spec.cameras) or None
+    Vi, Hi, Wi = V, None, None
+    if "images" in batch and batch["images"].dim() == 5:
+        Vi, Hi, Wi = (batch["images"].shape[i] for i in (1, 3, 4))
+    pc = batch.get("point_cloud")
+    N = pc.shape[1] if pc is not None and pc.dim() == 3 else None
+    return {
+        "proprio": (B, spec.proprio_dim), "action_history": (B, H, A), "history_mask": (B, H),
+        "actions": (B, Tp, A), "action_mask": (B, Tp), "point_cloud": (B, None, 3),
+        "images": (B, V, 3, None, None), "point_rgb": (B, N, 3), "point_mask": (B, N),
+        "depth": (B, Vi, Hi, Wi), "intrinsics": (B, Vi, 3, 3), "cam_to_base": (B, Vi, 4, 4),
+    }
+
+
+def _check_not_empty(batch: Batch, B: int) -> None:
+    mask = batch.get("point_mask")
+    n_valid = mask.sum(1) if mask is not None else torch.full((B,), batch["point_cloud"].shape[1])
+    if (n_valid == 0).any():
+        _fail("point_cloud", "is empty (no valid points) for sample(s) "
+              f"{torch.nonzero(n_valid == 0).flatten().tolist()}")
 
 
 def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int:
-    """Raise ``ValueError`` naming the first bad field; return the batch size."""
+    """Raise ``ValueError`` naming the first bad field; return the batch size.
+
+    Checks, in order: required fields (``spec.required``, + ``actions`` when ``train``), tensor types, a
+    non-empty batch, then per field dtype, shape and values (finite, ``|x| <= MAX_ABS``, the range rules in
+    the module table). An empty point cloud is an error only where the spec needs points.
+    """
     if not isinstance(batch, dict):
-        raise ValueError(f"batch must be a dict of tensors, got {type(batch).__name__}")
-    required = ["proprio", "action_history"]
-    required += ["point_cloud"] if spec.needs_points else []
-    required += ["images"] if spec.needs_images else []
-    required += ["actions"] if train else []
-    for key in required:
+        raise ValueError(f"batch must be a dict of tensors, got {type(batch).__name__}")  # noqa: TRY004  (contract)
+    for key in spec.required + (("actions",) if train else ()):
         if key not in batch:
             raise ValueError(f"batch is missing required field {key!r}")
     for key, t in batch.items():
         if key in OBS_KEYS + TARGET_KEYS and not isinstance(t, torch.Tensor):
-            raise ValueError(f"batch[{key!r}] must be a torch.Tensor, got {type(t).__name__}")
-    B = batch["proprio"].shape[0] if batch["proprio"].dim() == 2 else None
-    if B is None:
-        raise ValueError(f"batch['proprio'] has shape {tuple(batch['proprio'].shape)}, expected (B, S)")
-    A, H, Tp = spec.action_dim, spec.history, spec.horizon
-    V = len(spec.cameras) or None
-    shapes = {
-        "proprio": (B, spec.proprio_dim),
-        "action_history": (B, H, A),
-        "history_mask": (B, H),
-        "actions": (B, Tp, A),
-        "action_mask": (B, Tp),
-        "point_cloud": (B, None, 3),
-        "images": (B, V, 3, None, None),
-    }
-    if "point_cloud" in batch:
-        N = batch["point_cloud"].shape[1] if batch["point_cloud"].dim() == 3 else None
-        shapes.update(point_rgb=(B, N, 3), point_mask=(B, N))
-    if "images" in batch and batch["images"].dim() == 5:
-        _, V, _, Hi, Wi = batch["images"].shape
-        shapes.update(depth=(B, V, Hi, Wi), intrinsics=(B, V, 3, 3), cam_to_base=(B, V, 4, 4))
-    for key, expect in shapes.items():
+            _fail(key, f"must be a torch.Tensor, got {type(t).__name__}")
+    B = _batch_size(batch)
+    for key, expect in _expected_shapes(batch, spec, B).items():
         if key in batch:
+            _check_dtype(key, batch[key])
             _check_shape(key, batch[key], expect)
-            _check_finite(key, batch[key])
-    if "images" in batch and batch["images"].dtype != torch.uint8:
-        raise ValueError(f"batch['images'] must be uint8 (0-255), got {batch['images'].dtype}")
-    for key in BOOL_KEYS:
-        if key in batch and batch[key].dtype != torch.bool:
-            raise ValueError(f"batch[{key!r}] must be bool, got {batch[key].dtype}")
-    if "point_cloud" in batch:
-        mask = batch.get("point_mask")
-        n_valid = mask.sum(1) if mask is not None else torch.full((B,), batch["point_cloud"].shape[1])
-        if (n_valid == 0).any():
-            raise ValueError("batch['point_cloud'] is empty (no valid points) for sample(s) "
-                             f"{torch.nonzero(n_valid == 0).flatten().tolist()}")
+            if key in FLOAT_KEYS:
+                _check_magnitude(key, batch[key])
+            _VALUE_RULES.get(key, lambda t: None)(batch[key])
+    if spec.needs_points:
+        _check_not_empty(batch, B)
     return B
+
+
+def cast_floats(batch: Batch, dtype: torch.dtype) -> Batch:
+    """A new dict with every floating-point tensor in ``dtype`` (others, and the input, untouched)."""
+    return {k: v.to(dtype) if isinstance(v, torch.Tensor) and v.is_floating_point() else v
+            for k, v in batch.items()}
 
 
 def batch_to(batch: Batch, device: torch.device | str) -> Batch:

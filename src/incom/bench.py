@@ -22,8 +22,9 @@ from pathlib import Path
 import torch
 
 from incom.batch import batch_to
-from incom.config import parse_overrides, point_count
+from incom.config import parse_overrides
 from incom.model.flow import glob_kwargs
+from incom.threads import set_threads
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -53,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                          "sample cache is warm after its first epoch)")
     ts.add_argument("--repeats", type=int, default=10)
     ts.add_argument("--warmup", type=int, default=2)
-    ts.add_argument("--threads", type=int, default=2)
+    ts.add_argument("--threads", type=int, default=None, help="default: the cores idle at start-up (incom.threads)")
     ts.add_argument("--json", dest="json_path", help="write the figures (with command, machine, load) here")
 
 
@@ -75,7 +76,7 @@ def observation(policy, device, batch_size: int = 1, with_targets: bool = False)
 
     c = policy.config
     obs = random_batch(batch_size, A=c.action_dim, S=c.proprio_dim, V=len(c.cameras), H=c.history,
-                       Tp=c.horizon, img=128, N=point_count(c), with_targets=with_targets)
+                       Tp=c.horizon, img=128, N=c.batch_spec().cloud_points, with_targets=with_targets)
     return batch_to(obs, device)
 
 
@@ -372,12 +373,12 @@ def train_step_main(args) -> int:
     """Phases: medians of unprofiled steps. Modules: one profiled step; a module another top-level child calls
     counts in both, and work a child's methods do outside its modules' calls (FlowHead.loss) is outside."""
     load = os.getloadavg()
-    for flag in ("repeats", "batch_size", "threads"):
+    for flag in ("repeats", "batch_size"):
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
     from incom.train import make_optimizer
 
-    torch.set_num_threads(args.threads)
+    args.threads = set_threads(args.threads)
     torch.manual_seed(0)
     policy, dataset = _policy_and_data(args)
     policy.train()

@@ -1,9 +1,14 @@
-"""One entry point, ``incom <command>``; each command lives in its own module, imported only when used."""
+"""One entry point, ``incom <command>``; each command lives in its own module, imported only when used.
+
+A failing command prints one line, ``incom <command>: error: <problem>``, and exits 1 (``--debug`` or
+``INCOM_DEBUG=1`` re-raise it with its traceback); argparse usage errors exit 2, Ctrl-C exits 130.
+"""
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 # command -> (module, one-line help); a module defines add_arguments(parser) and main(args) -> int | None.
@@ -16,29 +21,94 @@ COMMANDS = {
     "bench": ("incom.bench", "benchmarks (latency, ...)"),
     "plot": ("incom.viz", "plots: scale-weights, attention, success, learning-curve"),
 }
+# What a user can cause (bad paths, values, ports, devices); any other exception is reported as a likely bug.
+USER_ERRORS = (ValueError, OSError, RuntimeError, ImportError)
+DEBUG_HELP = "on an error, show the Python traceback instead of one line (also INCOM_DEBUG=1)"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="incom", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``incom`` parser. Only ``command``'s module is imported, to add its options: the others are listed
+    with their one-line help, so ``incom --help`` stays fast (no torch)."""
+    parser = argparse.ArgumentParser(prog="incom", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help=DEBUG_HELP)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, (module, help_text) in COMMANDS.items():
         p = sub.add_parser(name, help=help_text, description=help_text)
-        try:
+        if name == command:
+            # SUPPRESS: a subparser default would overwrite a --debug given before the command
+            p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS, help=DEBUG_HELP)
             importlib.import_module(module).add_arguments(p)
-        except ModuleNotFoundError as e:
-            if e.name != module:
-                raise
-            p.set_defaults(_missing=module)
-        p.set_defaults(_module=module)
     return parser
 
 
+def command_in(argv: list[str]) -> str | None:
+    """The command word: the first non-option, since top-level options (-h, --debug) take no value."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def check_device(device: str) -> None:
+    """ValueError unless torch can use ``device``, so ``--device cuda`` fails before a model is loaded."""
+    import torch  # only commands with --device get here, and they import torch anyway
+
+    try:
+        dev = torch.device(device)
+    except RuntimeError as e:
+        raise ValueError(f"--device {device}: not a torch device (try cpu, cuda or cuda:0)") from e
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        why = "this torch build has no CUDA" if torch.version.cuda is None else "no CUDA GPU is visible"
+        raise ValueError(f"--device {device}: {why}; use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"--device {device}: only {torch.cuda.device_count()} CUDA device(s) visible")
+
+
+def describe(e: BaseException) -> str:
+    """One line naming the problem: OSErrors as 'path: reason', unexpected types with their name and a hint."""
+    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+        files = f"{e.filename} -> {e.filename2}" if e.filename2 is not None else str(e.filename)
+        text = f"{files}: {e.strerror}"
+    else:
+        text = str(e) or type(e).__name__
+    if not isinstance(e, USER_ERRORS):
+        text = f"{type(e).__name__}: {text} (likely a bug; --debug shows the traceback)"
+    return " ".join(text.split())
+
+
+def _debug_env() -> bool:
+    return os.environ.get("INCOM_DEBUG", "") not in ("", "0")
+
+
+def _run(args: argparse.Namespace) -> int:
+    if getattr(args, "device", None) is not None:
+        check_device(args.device)
+    return importlib.import_module(COMMANDS[args.command][0]).main(args) or 0
+
+
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if getattr(args, "_missing", None):
-        print(f"incom {args.command}: not available in this install ({args._missing} missing)", file=sys.stderr)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    command = command_in(argv)
+    try:
+        parser = build_parser(command)
+    except ModuleNotFoundError as e:
+        if "--debug" in argv or _debug_env():
+            raise
+        print(f"incom {command}: error: not available in this install ({e})", file=sys.stderr)
         return 2
-    return importlib.import_module(args._module).main(args) or 0
+    args = parser.parse_args(argv)
+    debug = args.debug or _debug_env()
+    try:
+        return _run(args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        return 130
+    except Exception as e:
+        if debug:
+            raise
+        message = describe(e)
+    # Printed after the handler: the freed traceback closes any open progress bar first, so this line is last.
+    print(f"incom {args.command}: error: {message}", file=sys.stderr)
+    return 1
 
 
 if __name__ == "__main__":

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import os
+from typing import Self
+
 import numpy as np
 from websockets.sync.client import connect
 
-from incom.serve.wire import packb, unpackb
+from incom.serve.wire import TOKEN_ENV, packb, unpackb
 
 
 class PolicyError(ValueError):
@@ -13,11 +16,19 @@ class PolicyError(ValueError):
 
 
 class PolicyClient:
-    """One connection = one action history on the server. Not thread-safe: use one client per thread."""
+    """One connection = one action history on the server. Not thread-safe: use one client per thread.
 
-    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float = 30.0):
+    ``token``: the server's shared secret, sent as ``Authorization: Bearer <token>`` (default
+    ``$INCOM_SERVE_TOKEN``; none when unset).
+    """
+
+    def __init__(self, host: str = "127.0.0.1", port: int = 8000, *, timeout: float = 30.0,
+                 token: str | None = None):
+        token = token or os.environ.get(TOKEN_ENV)
+        headers = {"Authorization": f"Bearer {token}"} if token else None
         # __enter__ gives the connection itself (websockets >= 16 warns when connect() is used bare).
-        self._ws = connect(f"ws://{host}:{port}", max_size=None, compression=None, open_timeout=timeout).__enter__()
+        self._ws = connect(f"ws://{host}:{port}", max_size=None, compression=None, open_timeout=timeout,
+                           additional_headers=headers).__enter__()
         self.timeout = timeout
         self.metadata: dict = unpackb(self._ws.recv(timeout))
         if self.metadata.get("type") != "metadata":
@@ -53,7 +64,7 @@ class PolicyClient:
     def close(self) -> None:
         self._ws.close()
 
-    def __enter__(self) -> PolicyClient:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -2,8 +2,11 @@
 success rate per seed, mean ± std over seeds (population std, ddof=0) — with receding-horizon execution of
 the Tp-step chunk (``--execute`` actions run before re-planning; default: the whole chunk).
 
-Success is "success once": an episode succeeds if ``info["success"]`` is true at any step, and it ends there
-(MS-HAB's subtask metric; nothing after the first success can change it). Episode ``i`` of seed ``s`` resets
+Both of MS-HAB's subtask metrics: "success once" (``info["success"]`` true at any step; ``success``, ``mean``
+and ``seeds`` hold it) and "success at end" (true at the last step; ``*_at_end``). Episodes run to the env's
+length, as MS-HAB's evaluation ignores terminations; ``stop_at_success`` ends them at the first success (faster,
+success at end then not measured: None). ``stationary_head`` zeroes the head's actions (MS-HAB's
+``FetchActionWrapper(stationary_head=True)``, which its evaluation configs use): the head stays at its rest pose. Episode ``i`` of seed ``s`` resets
 the env with seed ``s * 100000 + i``; the policy's sampling generator uses the same seed. Control ticks between
 re-plans step the physics without rendering the cameras (nothing reads those observations).
 """
@@ -12,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import sys
 import time
@@ -22,8 +24,8 @@ import numpy as np
 import torch
 
 from incom.batch import OBS_KEYS
-from incom.config import point_count
 from incom.history import ActionHistory
+from incom.threads import add_threads_argument, set_threads
 
 SEED_STRIDE = 100_000
 _W: dict = {}  # per-worker-process policy + env, set by _init_worker
@@ -34,16 +36,13 @@ def env_seed(seed: int, episode: int) -> int:
 
 
 def obs_to_batch(obs: dict, history: ActionHistory, device: torch.device) -> dict:
-    """One env observation (numpy, no batch dim) + the executed-action history -> a batch of size 1."""
+    """One env observation (numpy, no batch dim) + the executed-action history -> a batch of size 1.
+
+    Dtypes stay as the env gives them: ``Policy.predict_action_chunk`` validates and casts floats itself."""
     actions, mask = history.arrays()
     fields = {k: v for k, v in obs.items() if k in OBS_KEYS}
     fields.update(action_history=actions, history_mask=mask)
-    batch = {}
-    for key, value in fields.items():
-        t = torch.as_tensor(np.asarray(value))
-        t = t.float() if t.is_floating_point() else t
-        batch[key] = t.unsqueeze(0).to(device)
-    return batch
+    return {key: torch.as_tensor(np.asarray(value)).unsqueeze(0).to(device) for key, value in fields.items()}
 
 
 def _round(x, nd: int = 4) -> list:
@@ -51,9 +50,10 @@ def _round(x, nd: int = 4) -> list:
 
 
 def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps: int | None = None,
-                temporal_ensemble: bool = False, video_dir: Path | None = None, task: str = "task") -> dict:
-    """Roll one episode (``max_steps`` None: the env's length); returns its record (success, steps, executed
-    actions, per-step scale weights of the chunk each action came from)."""
+                temporal_ensemble: bool = False, video_dir: Path | None = None, task: str = "task",
+                stop_at_success: bool = False, stationary_head: bool = False) -> dict:
+    """Roll one episode (``max_steps`` None: the env's length); returns its record (success once / at end, the
+    first success step, executed actions, per-step scale weights of the chunk each action came from)."""
     cfg = policy.config
     max_steps = max_steps or env.max_episode_steps
     s = env_seed(seed, episode)
@@ -64,9 +64,10 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     queue: list[np.ndarray] = []
     actions, weights, replans, frames = [], [], [], []
     head = list(env.cameras).index("fetch_head") if "fetch_head" in env.cameras else 0
-    success, step = bool(info.get("success", False)), 0
-    w_chunk = None
-    while not success and step < max_steps:
+    success = bool(info.get("success", False))
+    first = 0 if success else None
+    step, w_chunk = 0, None
+    while step < max_steps and not (stop_at_success and first is not None):
         if video_dir is not None:
             frames.append(np.asarray(obs["images"])[head].transpose(1, 2, 0))
         if temporal_ensemble:
@@ -79,6 +80,8 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
                 queue, w_chunk = list(chunk[:execute]), getattr(policy, "last_scale_weights", None)
                 replans.append(step)
             action = queue.pop(0)
+        if stationary_head:
+            action = hold_head(action, policy.layout)
         # Between re-plans no one reads the observation, so the cameras are not rendered (physics still steps).
         observe = temporal_ensemble or video_dir is not None or not queue
         obs, _, terminated, truncated, info = step_env(env, action, observe)
@@ -87,15 +90,27 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
         if w_chunk is not None:
             weights.append(_round(w_chunk[0].float().cpu()))
         success, step = bool(info.get("success", False)), step + 1
-        if terminated or truncated:
+        first = step if first is None and success else first
+        if truncated or (terminated and not success):  # a failure ends it; success terminations are ignored
             break
-    record = {"seed": seed, "episode": episode, "env_seed": s, "success": success, "steps": step,
-              "replan_steps": replans, "actions": _round(actions)}
+    record = {"seed": seed, "episode": episode, "env_seed": s, "success": first is not None,
+              "success_once": first is not None, "success_at_end": None if stop_at_success else success,
+              "success_step": first, "steps": step, "replan_steps": replans, "actions": _round(actions)}
     if weights:
         record["scale_weights"] = weights
     if video_dir is not None and frames:
         record["video"] = str(write_video(frames, Path(video_dir) / f"{task}_s{seed}_e{episode:04d}.mp4"))
     return record
+
+
+def hold_head(action: np.ndarray, layout) -> np.ndarray:
+    """The action with its head dims zeroed (delta control: the head holds its pose); layouts without a head pass."""
+    dims = [i for i, n in enumerate(layout.names) if n.startswith("head_")]
+    if not dims:
+        return action
+    out = np.array(action, copy=True)
+    out[dims] = 0.0
+    return out
 
 
 def step_env(env, action, observe: bool):
@@ -141,7 +156,8 @@ def _worker_episode(seed: int, episode: int, opts: dict) -> dict:
     return run_episode(_W["policy"], _W["env"], seed, episode, **opts)
 
 
-def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int, overrides: dict | None):
+def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int, overrides: dict | None,
+              threads: int):
     """Yield episode records, in one process (reusing one env) or ``workers`` spawned processes."""
     if workers <= 1:
         env = make_env(task, n_points=n_points)  # one env for all episodes: creating one costs seconds
@@ -153,7 +169,7 @@ def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers:
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
-    threads = max(1, (os.cpu_count() or 1) // workers)
+    threads = max(1, threads // workers)  # the workers share the cores this process was given
     # spawn: a forked SAPIEN/Vulkan context is not safe to reuse in the child.
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
                              initargs=(str(policy_dir), task, n_points, make_env, str(policy.device), threads,
@@ -166,7 +182,8 @@ def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers:
 def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute: int | None = None,
              max_steps: int | None = None, temporal_ensemble: bool = False, video_dir: Path | None = None,
              n_points: int | None = None, workers: int = 1, make_env=None, policy_dir: Path | None = None,
-             overrides: dict | None = None) -> dict:
+             overrides: dict | None = None, stop_at_success: bool = False, stationary_head: bool = False,
+             threads: int | None = None) -> dict:
     """Run the protocol; returns the result dict (without ``command``/``run``). ``workers > 1`` needs
     ``policy_dir`` (each process loads its own copy, with ``overrides`` — the ones ``policy`` was loaded with)
     and a picklable ``make_env``."""
@@ -179,36 +196,52 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
         raise ValueError(f"--temporal-ensemble: policy {policy.name!r} has no select_action")
     if workers > 1 and policy_dir is None:
         raise ValueError("workers > 1 needs policy_dir")
-    n_points = n_points or point_count(policy.config)
+    n_points = policy.config.batch_spec().cloud_points if n_points is None else n_points
     t0 = time.perf_counter()
     opts = {"execute": execute, "max_steps": max_steps, "temporal_ensemble": temporal_ensemble,
-            "video_dir": video_dir, "task": task}
+            "video_dir": video_dir, "task": task, "stop_at_success": stop_at_success,
+            "stationary_head": stationary_head}
     jobs = [(s, i) for s in seeds for i in range(episodes)]
     records = []
     bar = tqdm(total=len(jobs), desc=f"eval {task}", dynamic_ncols=True)
-    for rec in _episodes(jobs, policy.eval(), policy_dir, task, n_points, make_env, opts, workers, overrides):
+    threads = threads or torch.get_num_threads()
+    for rec in _episodes(jobs, policy.eval(), policy_dir, task, n_points, make_env, opts, workers, overrides,
+                         threads):
         records.append(rec)
         bar.update(1)
         bar.set_postfix(success=f"{np.mean([r['success'] for r in records]):.3f}")
     bar.close()
     records.sort(key=lambda r: (r["seed"], r["episode"]))
-    rates = {str(s): float(np.mean([r["success"] for r in records if r["seed"] == s])) for s in seeds}
-    values = np.array(list(rates.values()))
-    return {"task": task, "policy": policy.name, "episodes_per_seed": episodes, "seeds": rates,
-            "mean": float(values.mean()), "std": float(values.std()), "execute": execute,
+    once, at_end = _rates(records, seeds, "success_once"), _rates(records, seeds, "success_at_end")
+    return {"task": task, "policy": policy.name, "episodes_per_seed": episodes, **once,
+            **{f"{k}_at_end": v for k, v in at_end.items()}, "execute": execute,
             "max_steps": opts["max_steps"], "temporal_ensemble": temporal_ensemble, "workers": workers,
-            "overrides": overrides or {},
+            "stop_at_success": stop_at_success, "stationary_head": stationary_head, "overrides": overrides or {},
             "episodes": records, "wall_s": time.perf_counter() - t0}
+
+
+def _rates(records: list[dict], seeds, key: str) -> dict:
+    """{"seeds": {seed: rate}, "mean", "std"} of ``key`` (all None where it was not measured)."""
+    if any(r[key] is None for r in records):
+        return {"seeds": None, "mean": None, "std": None}
+    rates = {str(s): float(np.mean([r[key] for r in records if r["seed"] == s])) for s in seeds}
+    values = np.array(list(rates.values()))
+    return {"seeds": rates, "mean": float(values.mean()), "std": float(values.std())}
 
 
 def markdown_table(result: dict) -> str:
     seeds = list(result["seeds"])
-    head = "| task | policy | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | episodes/seed |"
-    sep = "|" + "---|" * (len(seeds) + 4)
-    cells = " | ".join(f"{100 * result['seeds'][s]:.1f}" for s in seeds)
-    row = (f"| {result['task']} | {result['policy']} | {cells} | "
-           f"{100 * result['mean']:.1f} ± {100 * result['std']:.1f} | {result['episodes_per_seed']} |")
-    return f"Success rate (%), `{result.get('command', '')}`\n\n{head}\n{sep}\n{row}\n"
+    head = "| task | policy | metric | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | episodes/seed |"
+    sep = "|" + "---|" * (len(seeds) + 5)
+    rows = [head, sep]
+    for metric, suffix in (("success once", ""), ("success at end", "_at_end")):
+        if result.get(f"seeds{suffix}") is None:
+            continue
+        cells = " | ".join(f"{100 * result[f'seeds{suffix}'][s]:.1f}" for s in seeds)
+        rows.append(f"| {result['task']} | {result['policy']} | {metric} | {cells} | "
+                    f"{100 * result[f'mean{suffix}']:.1f} ± {100 * result[f'std{suffix}']:.1f} | "
+                    f"{result['episodes_per_seed']} |")
+    return f"Success rate (%), `{result.get('command', '')}`\n\n" + "\n".join(rows) + "\n"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -221,10 +254,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--execute", type=int, default=None, help="actions run per chunk before re-planning (default Tp)")
     p.add_argument("--max-steps", type=int, default=None, help="override the env's episode length")
     p.add_argument("--temporal-ensemble", action="store_true", help="use the policy's select_action (ACT)")
+    p.add_argument("--stop-at-success", action="store_true",
+                   help="end an episode at its first success (faster; success at end is then not measured)")
+    p.add_argument("--stationary-head", action="store_true",
+                   help="ignore the policy's head actions, holding the head at its rest pose (MS-HAB's protocol)")
     p.add_argument("--n-points", type=int, default=None, help="default: the policy config's")
     # Measured on 2 cores (pick, 160 steps): 2 processes 1.13 vs 1 process 1.08 env steps/s, so 1 by default.
     p.add_argument("--workers", type=int, default=1, help="parallel env processes (pays off on many cores)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
+    add_threads_argument(p)
     p.add_argument("--heldout", nargs="+", help="demo folders the policy never trained on: also report the "
                    "held-out action MSE (incom.heldout)")
     p.add_argument("--heldout-samples", type=int, default=128)
@@ -238,13 +276,16 @@ def main(args: argparse.Namespace) -> int:
     from incom.policies.base import Policy
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    threads = set_threads(args.threads)
     policy_dir = latest_policy_dir(args.run)
     overrides = parse_overrides(args.set)
     policy = Policy.load(policy_dir, map_location=args.device, overrides=overrides)
     result = evaluate(policy, args.task, seeds=args.seeds, episodes=args.episodes, execute=args.execute,
                       max_steps=args.max_steps, temporal_ensemble=args.temporal_ensemble,
                       video_dir=Path(args.video) if args.video else None, n_points=args.n_points,
-                      workers=args.workers, policy_dir=policy_dir, overrides=overrides)
+                      workers=args.workers, policy_dir=policy_dir, overrides=overrides,
+                      stop_at_success=args.stop_at_success, stationary_head=args.stationary_head,
+                      threads=threads)
     result.update(run=str(args.run), policy_dir=str(policy_dir), command=shlex.join(sys.argv))
     if args.heldout:
         from incom.data import make_dataset
@@ -257,6 +298,7 @@ def main(args: argparse.Namespace) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
     out.with_suffix(".md").write_text(markdown_table(result))
-    print(f"{args.task}: {100 * result['mean']:.1f} ± {100 * result['std']:.1f} % over seeds {args.seeds} "
-          f"({args.episodes} episodes each) -> {out}")
+    at_end = "" if result["mean_at_end"] is None else f", at end {100 * result['mean_at_end']:.1f} %"
+    print(f"{args.task}: success once {100 * result['mean']:.1f} ± {100 * result['std']:.1f} %{at_end} over seeds "
+          f"{args.seeds} ({args.episodes} episodes each) -> {out}")
     return 0

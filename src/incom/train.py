@@ -21,12 +21,22 @@ import torch
 from torch.utils.data import DataLoader, Sampler
 
 from incom.batch import batch_to
-from incom.checkpoint import latest_checkpoint, load_trainer_state, rng_state, save_checkpoint, set_rng_state
+from incom.checkpoint import (
+    clean_checkpoints,
+    latest_checkpoint,
+    list_checkpoints,
+    resume_point,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+)
 from incom.config import parse_overrides
+from incom.threads import add_threads_argument, set_threads
 
 PAPER_WARMUP = 1000
 # Settings that may change on --resume; every other one must match the run's train_config.json.
-RESUME_MUTABLE = {"out", "steps", "save_every", "keep", "log_every", "num_workers", "resume", "mixed_precision"}
+RESUME_MUTABLE = {"out", "steps", "save_every", "keep", "log_every", "num_workers", "resume", "mixed_precision",
+                  "threads"}
 SCALE_NAMES = ("w_S", "w_M", "w_D")
 
 
@@ -89,6 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep", type=int, default=3, help="keep the newest K checkpoints")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--num-workers", type=int, default=2)
+    add_threads_argument(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), default=None,
                    help="default: whatever `accelerate launch` / its config says")
@@ -112,12 +123,19 @@ def _resolve_resume(args: argparse.Namespace) -> argparse.Namespace:
     merged = dict(vars(args))
     for key, old in saved.items():
         new = merged.get(key)
-        if key in RESUME_MUTABLE or new == old:
+        if key in RESUME_MUTABLE or _same_setting(key, old, new):
             continue
         if new != defaults.get_default(key):
             raise ValueError(f"--resume: {path} has {key}={old!r} but the command gives {new!r}")
         merged[key] = old
     return argparse.Namespace(**merged)
+
+
+def _same_setting(key: str, old, new) -> bool:
+    """``--data`` folders compare as resolved paths (``demos/`` is ``demos``), every other setting by value."""
+    if key == "data" and old and new:
+        return [Path(d).resolve() for d in old] == [Path(d).resolve() for d in new]
+    return new == old
 
 
 def _build_policy(args, ckpt: Path | None):
@@ -232,16 +250,16 @@ def main(args: argparse.Namespace) -> int:
     from accelerate.utils import set_seed
     args = _resolve_resume(args)
     out = Path(args.out)
-    ckpt = latest_checkpoint(out) if args.resume else None
-    if not args.resume and latest_checkpoint(out) is not None:
+    if not args.resume and list_checkpoints(out):
         raise ValueError(f"{out} already has checkpoints; pass --resume or choose a new --out")
-    for flag in ("steps", "save_every", "batch_size", "log_every"):
+    for flag in ("steps", "save_every", "batch_size", "log_every", "keep"):
         if getattr(args, flag) < 1:
             raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
+    set_threads(args.threads)
     acc = Accelerator(mixed_precision=args.mixed_precision,
                       kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=args.find_unused_parameters)])
     set_seed(args.seed, device_specific=True)
-    state = load_trainer_state(ckpt) if ckpt is not None else None
+    ckpt, state = _resume(out, acc, args.keep) if args.resume else (None, None)
     start = state["step"] if state is not None else 0
     if args.resume:
         acc.print(f"incom train: resuming {ckpt} at step {start}" if ckpt else
@@ -276,6 +294,16 @@ def main(args: argparse.Namespace) -> int:
     _loop(run, loader, start, out)
     acc.print(f"incom train: {args.steps} steps done; newest checkpoint {latest_checkpoint(out)}")
     return 0
+
+
+def _resume(out: Path, acc, keep: int) -> tuple[Path | None, dict | None]:
+    """The newest intact checkpoint and its trainer state (or none); then, once every process has read its own,
+    the main one deletes what killed writes and prunes left."""
+    ckpt, state = resume_point(out) or (None, None)
+    acc.wait_for_everyone()
+    if acc.is_main_process:
+        clean_checkpoints(out, keep, protect=ckpt)
+    return ckpt, state
 
 
 def _restore_rng(states: list[dict], acc, fallback_seed: int) -> None:

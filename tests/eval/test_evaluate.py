@@ -33,16 +33,46 @@ def test_protocol_result_schema_and_rates(forward_policy):
     assert [(e["seed"], e["episode"]) for e in res["episodes"]] == [(s, i) for s in (0, 1) for i in range(3)]
     ep = res["episodes"][4]
     assert ep["env_seed"] == env_seed(1, 1) == 100_001
-    assert 3 <= ep["steps"] <= 8 and len(ep["actions"]) == ep["steps"] and len(ep["actions"][0]) == 13
+    assert 3 <= ep["success_step"] <= 8 and ep["steps"] == 30  # MS-HAB's protocol: run to the env's length
+    assert ep["success_once"] and ep["success_at_end"] and res["mean_at_end"] == 1.0
+    assert len(ep["actions"]) == ep["steps"] and len(ep["actions"][0]) == 13
     assert len(ep["scale_weights"]) == ep["steps"] and sum(ep["scale_weights"][0]) == pytest.approx(1, abs=1e-3)
     json.dumps(res)  # the whole record must be JSON-serialisable
+
+
+def test_success_once_and_at_end_differ_when_success_is_lost(forward_policy):
+    res = evaluate(forward_policy, "fake_pass", seeds=(0,), episodes=2, make_env=train_fakes.make_env)
+    assert res["mean"] == 1.0 and res["mean_at_end"] == 0.0
+    assert all(e["success_once"] and e["success_at_end"] is False for e in res["episodes"])
+    table = markdown_table(res)
+    assert "| fake_pass | test_mlp | success once | 100.0 | 100.0 ± 0.0 | 2 |" in table
+    assert "| fake_pass | test_mlp | success at end | 0.0 | 0.0 ± 0.0 | 2 |" in table
+
+
+def test_stop_at_success_ends_episodes_early_and_leaves_at_end_unmeasured(forward_policy):
+    res = evaluate(forward_policy, "fake_pass", seeds=(0,), episodes=2, make_env=train_fakes.make_env,
+                   stop_at_success=True)
+    assert all(e["steps"] == e["success_step"] < 30 and e["success_at_end"] is None for e in res["episodes"])
+    assert res["mean"] == 1.0 and res["mean_at_end"] is None and res["seeds_at_end"] is None
+    assert "success at end" not in markdown_table(res)
+
+
+def test_stationary_head_zeroes_head_actions_in_execution_and_history(forward_policy):
+    with torch.no_grad():
+        forward_policy.net[-1].bias.view(forward_policy.config.horizon, -1)[:, 8:10] = 0.7  # head_pan, head_tilt
+    moved = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, max_steps=4,
+                     make_env=train_fakes.make_env)["episodes"][0]["actions"]
+    held = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, max_steps=4,
+                    make_env=train_fakes.make_env, stationary_head=True)["episodes"][0]["actions"]
+    assert all(a[8] == pytest.approx(0.7) for a in moved)
+    assert all(a[8] == a[9] == 0.0 and a[0] == pytest.approx(1.0) for a in held)
 
 
 def test_failing_task_runs_env_length_and_mean_std_over_seeds(forward_policy, monkeypatch):
     res = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=2, make_env=train_fakes.make_env)
     assert res["mean"] == 0.0 and all(e["steps"] == 30 for e in res["episodes"])  # FakeEnv length
-    table = markdown_table({**res, "seeds": {"0": 0.5, "1": 1.0}, "mean": 0.75, "std": 0.25})
-    assert "| fake_never | test_mlp | 50.0 | 100.0 | 75.0 ± 25.0 | 2 |" in table
+    table = markdown_table({**res, "seeds": {"0": 0.5, "1": 1.0}, "mean": 0.75, "std": 0.25, "seeds_at_end": None})
+    assert "| fake_never | test_mlp | success once | 50.0 | 100.0 | 75.0 ± 25.0 | 2 |" in table
 
 
 def test_receding_horizon_replans_and_feeds_executed_history(forward_policy):
@@ -97,7 +127,7 @@ def test_cli_writes_json_and_markdown(forward_policy, tmp_path):
     res = json.loads(out.read_text())
     assert SCHEMA | {"run", "command"} <= set(res) and set(res["seeds"]) == {"0", "1", "2"}
     assert len(res["episodes"]) == 6 and res["execute"] == 4
-    assert "| fake_reach | test_mlp | 100.0 | 100.0 | 100.0 | 100.0 ± 0.0 | 2 |" in out.with_suffix(".md").read_text()
+    assert "| fake_reach | test_mlp | success once | 100.0 | 100.0 | 100.0 | 100.0 ± 0.0 | 2 |" in out.with_suffix(".md").read_text()
 
 
 @pytest.mark.sim
@@ -122,6 +152,6 @@ def test_cli_set_overrides_inference_config_and_names_bad_keys(forward_policy, t
     assert cli_main(base + ["--set", "sleep_s=0.5"]) == 0
     assert json.loads(out.read_text())["overrides"] == {"sleep_s": 0.5}
     with pytest.raises(ValueError, match="cannot override.*nope"):
-        cli_main(base + ["--set", "nope=1"])
+        cli_main(["--debug", *base, "--set", "nope=1"])
     with pytest.raises(ValueError, match="does not match the config"):  # an architecture change, not inference
-        cli_main(base + ["--set", "hidden=64"])
+        cli_main(["--debug", *base, "--set", "hidden=64"])

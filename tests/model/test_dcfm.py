@@ -218,3 +218,41 @@ def test_several_flow_samples_share_the_observation_and_are_each_a_flow_loss():
     assert all(p.grad is not None for p in net.base.blocks[0].cross_attn.parameters())
     with pytest.raises(ValueError, match="samples"):
         FlowHead(net, FETCH, TP, samples=0)
+
+
+@pytest.mark.parametrize("adaln,global_cond", [(True, False), (False, False), (False, True)])
+def test_euler_plan_equals_the_per_step_decoder(adaln, global_cond, monkeypatch):
+    dec = decoder(adaln=adaln, global_cond=global_cond)
+    with torch.no_grad():
+        for p in dec.parameters():  # away from adaLN-Zero's zero init, so every modulation path matters
+            p.normal_(0, 0.3)
+    head = FlowHead(dec, FETCH, TP, steps=5).eval()
+    _, _, cond, mask = inputs()
+    mask[1, 3:] = False
+    glob = torch.randn(B, D) if adaln or global_cond else None
+    noise = torch.randn(B, TP, 13)
+    with torch.no_grad():
+        assert dec.euler_plan(dec.prepare(cond, mask), 5, glob) is not None
+        fast = head.sample(cond, mask, noise=noise, glob=glob)
+        monkeypatch.setattr(DCFMDecoder, "euler_plan", lambda self, *a: None)
+        slow = head.sample(cond, mask, noise=noise, glob=glob)
+    assert slow.abs().max() > 1.0
+    torch.testing.assert_close(fast, slow, rtol=1e-5, atol=1e-5)
+
+
+def test_euler_plan_follows_weight_updates_and_skips_other_modes():
+    dec = decoder(adaln=True)
+    head = FlowHead(dec, FETCH, TP, steps=3).eval()
+    _, _, cond, mask = inputs()
+    glob, noise = torch.randn(B, D), torch.randn(B, TP, 13)
+    with torch.no_grad():
+        before = head.sample(cond, mask, noise=noise, glob=glob)
+        dec.base.blocks[0].ada[1].bias.add_(0.5)  # in place, as an optimiser step: the stacked copy must follow
+        after = head.sample(cond, mask, noise=noise, glob=glob)
+    assert not torch.allclose(before, after)
+    with torch.no_grad():
+        for mode in ("shared", "sequential", "unidirectional"):
+            other = decoder(mode=mode)
+            assert other.euler_plan(other.prepare(cond, mask), 3, None) is None
+        assert decoder(trend_token=False).euler_plan(dec.prepare(cond, mask), 3, None) is None
+    assert dec.euler_plan(dec.prepare(cond, mask), 3, glob) is None  # autograd on: the generic path

@@ -1,6 +1,7 @@
 import pytest
 import torch
 
+from incom.model.dcfm_plan import EulerPlan
 from incom.model.dense_head import DenseHead
 from incom.model.qformer import QFormerFusion
 from incom.policies import make_policy
@@ -128,6 +129,7 @@ def test_observation_is_encoded_once_per_chunk(monkeypatch):
 
     monkeypatch.setattr(policy, "encode", count("encode", encode))
     monkeypatch.setattr(policy.head.net, "forward", count("decoder", net))
+    monkeypatch.setattr(EulerPlan, "__call__", count("decoder", EulerPlan.__call__))  # the batched fast path
     b = batch()
     b.pop("actions")
     policy.predict_action_chunk(b)

@@ -28,6 +28,5 @@ class LinearTestPolicy(Policy):
         loss = nn.functional.mse_loss(self._predict(batch), batch["actions"])
         return loss, {"loss": loss.item()}
 
-    def predict_action_chunk(self, obs, generator=None):
-        self.validate(obs)
+    def _predict_chunk(self, obs, generator=None):
         return self._predict(obs)

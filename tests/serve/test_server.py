@@ -88,7 +88,7 @@ def test_two_concurrent_clients_keep_separate_histories(server, policy):
                     out.append(c.infer(make_obs(r), executed_actions=ex)["actions"])
                     executed.append(ex)
                 results[name] = (out, executed)
-        except Exception as e:  # surfaced in the main thread
+        except Exception as e:  # noqa: BLE001 - surfaced in the main thread
             errors.append(e)
 
     threads = [threading.Thread(target=run, args=a) for a in (("a", 1.0), ("b", -2.0))]

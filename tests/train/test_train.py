@@ -105,12 +105,13 @@ def test_cli_train_then_eval_smoke(tmp_path, fakes):
     assert cli_main(["eval", "--run", str(run), "--task", "fake_reach", "--episodes", "1", "--seeds", "0",
                      "--max-steps", "5"]) == 0
     result = json.loads((run / "eval" / "fake_reach.json").read_text())
-    assert result["episodes"][0]["steps"] <= 5 and result["policy"] == "test_mlp"
-    assert (run / "eval" / "fake_reach.md").read_text().count("| fake_reach |") == 1
+    assert result["episodes"][0]["success_step"] <= 5 and result["policy"] == "test_mlp"
+    table = (run / "eval" / "fake_reach.md").read_text()
+    assert table.count("| fake_reach | test_mlp | success once |") == table.count("| success at end |") == 1
     with pytest.raises(ValueError, match="already has checkpoints"):
-        cli_main(["train", "--data", str(data), "--out", str(run), "--steps", "20", *TINY])
+        cli_main(["--debug", "train", "--data", str(data), "--out", str(run), "--steps", "20", *TINY])
     with pytest.raises(ValueError, match="lr=0.0001 but the command gives 0.5"):
-        cli_main(["train", "--out", str(run), "--steps", "30", "--resume", "--lr", "0.5", *TINY])
+        cli_main(["--debug", "train", "--out", str(run), "--steps", "30", "--resume", "--lr", "0.5", *TINY])
 
 
 def test_multitask_folders_pool_stats(tmp_path, fakes):

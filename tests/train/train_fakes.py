@@ -66,8 +66,7 @@ class MLPPolicy(Policy):
         scale = -(w_t * w_t.clamp_min(1e-8).log()).sum(-1).mean()
         return flow + 0.01 * scale, {"loss/flow": flow.detach(), "loss/scale": scale.detach(), "w_t": w_t.detach()}
 
-    @torch.no_grad()
-    def predict_action_chunk(self, obs, generator=None):
+    def _predict_chunk(self, obs, generator=None):
         s, x = self._features(obs)
         self.last_scale_weights = self.gate(s).softmax(-1)
         pred = self.net(x).view(-1, self.config.horizon, self.config.action_dim)
@@ -124,13 +123,14 @@ def write_demo_dir(path: Path, n: int = 24, seed: int = 0) -> Path:
 
 
 class FakeEnv:
-    """A 1-D reach: proprio[0] moves by action[0] * 0.1 each step; success once it passes 0.5."""
+    """A 1-D reach: proprio[0] moves by action[0] * 0.1 each step; success once it passes 0.5 (``fake_pass``:
+    only while it is in (0.5, 1.5), so a policy that keeps driving succeeds once but not at the end)."""
 
     cameras = ("fetch_head", "fetch_hand")
 
     def __init__(self, task: str, seed: int = 0, n_points: int = 64, max_episode_steps: int = 30,
                  proprio_dim: int = 8):
-        if task not in ("fake_reach", "fake_never"):
+        if task not in ("fake_reach", "fake_never", "fake_pass"):
             raise ValueError(f"unknown fake task {task!r}")
         self.task, self.max_episode_steps, self.proprio_dim, self.n_points = task, max_episode_steps, proprio_dim, n_points
         self.rng = np.random.default_rng(seed)
@@ -152,7 +152,7 @@ class FakeEnv:
         if action.shape != (13,):
             raise ValueError(f"action shape {action.shape}")
         self.x += 0.1 * float(action[0])
-        success = self.task == "fake_reach" and self.x > 0.5
+        success = self.x > 0.5 and (self.task == "fake_reach" or self.task == "fake_pass" and self.x < 1.5)
         return self._obs(), 0.0, False, False, {"success": success}
 
 

@@ -156,4 +156,4 @@ def test_bad_inputs_name_the_path(tree):
         with pytest.raises(ValueError, match="expected LABEL=RUN"):
             curve.parse_curve(spec)
     with pytest.raises(ValueError, match="label 'x' given twice"):
-        cli.main(["plot", "learning-curve", "--curve", "x=a", "--curve", "x=b", "--heldout", "h"])
+        cli.main(["--debug", "plot", "learning-curve", "--curve", "x=a", "--curve", "x=b", "--heldout", "h"])

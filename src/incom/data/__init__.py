@@ -7,7 +7,6 @@ from pathlib import Path
 
 from torch.utils.data import ConcatDataset, Dataset
 
-from incom.config import point_count
 from incom.data.maniskill_h5 import ManiSkillH5Dataset, find_h5_files
 from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs
 from incom.data.stats import load_stats, save_stats
@@ -21,15 +20,16 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
     """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5 demos.
 
     Several LeRobot folders become a ``ConcatDataset`` of one reader each (the reader takes one root).
-    Uses ``config.history``, ``config.horizon``, ``config.cameras``, ``config.seed`` and the point count
-    (``incom.config.point_count``: ``points.n_points`` or ``n_points``, else 1024); extra keyword arguments go
-    to the dataset constructor.
+    History, horizon, cameras and the point count come from ``config.batch_spec()`` (``cloud_points``: the
+    policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword arguments go to the dataset
+    constructor.
     """
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("make_dataset needs at least one path")
-    kwargs = {"history": config.history, "horizon": config.horizon, "cameras": tuple(config.cameras),
-              "n_points": point_count(config), "seed": getattr(config, "seed", 0), **kwargs}
+    spec = config.batch_spec()
+    kwargs = {"history": spec.history, "horizon": spec.horizon, "cameras": spec.cameras,
+              "n_points": spec.cloud_points, "seed": getattr(config, "seed", 0), **kwargs}
     lerobot = [p for p in paths if _is_lerobot(p)]
     if lerobot and len(lerobot) != len(paths):
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos in one dataset")

@@ -35,7 +35,7 @@ from torch.utils.data import Dataset
 
 from incom.data.obs import depth_to_metres
 from incom.data.pointcloud import fuse_views
-from incom.data.stats import RunningStats
+from incom.data.stats import RunningStats, check_finite
 from incom.data.windows import EpisodeIndex, split_window, window_bounds
 
 IMAGE_PREFIX, DEPTH_PREFIX = "observation.images.", "observation.depth."
@@ -78,6 +78,24 @@ def _read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
         raise ValueError(f"{path}: cannot read parquet ({e})") from e
 
 
+def _read_schema(path: Path) -> pa.Schema:
+    try:
+        return pq.read_schema(path)
+    except (OSError, pa.ArrowInvalid) as e:
+        raise ValueError(f"{path}: cannot read parquet ({e})") from e
+
+
+def _template(info: dict, key: str, root: Path, **fields) -> Path:
+    """``root / info[key].format(**fields)``; ValueError naming info.json when the template is absent or bad."""
+    try:
+        return root / str(info[key]).format(**fields)
+    except KeyError as e:
+        what = f"no {key!r} template" if key not in info else f"{key} {info[key]!r} uses unknown field {e}"
+        raise ValueError(f"{root}/meta/info.json: {what}") from e
+    except (IndexError, ValueError) as e:
+        raise ValueError(f"{root}/meta/info.json: bad {key} template {info[key]!r} ({e})") from e
+
+
 def read_episodes(root: Path, video_keys: Sequence[str]) -> list[dict]:
     """Rows of meta/episodes/*/*.parquet (only the columns we use), sorted by episode_index."""
     files = sorted((root / "meta" / "episodes").glob("chunk-*/file-*.parquet"))
@@ -88,7 +106,7 @@ def read_episodes(root: Path, video_keys: Sequence[str]) -> list[dict]:
         cols += [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp", "to_timestamp")]
     rows = []
     for f in files:
-        schema = pq.read_schema(f)
+        schema = _read_schema(f)
         missing = [c for c in cols if c not in schema.names]
         if missing:
             raise ValueError(f"{f}: episode index lacks columns {missing}")
@@ -113,7 +131,6 @@ class LeRobotDataset(Dataset):
         try:
             self.fps = float(self.info["fps"])
             self.features: dict = self.info["features"]
-            self.data_path: str = self.info["data_path"]
         except (KeyError, TypeError, ValueError) as e:
             raise ValueError(f"{self.root}/meta/info.json: missing or bad field {e}") from e
         for key in (ACTION, STATE):
@@ -122,6 +139,8 @@ class LeRobotDataset(Dataset):
         self.cameras = self._pick_cameras(cameras)
         self._visual = {k: f for k, f in self.features.items() if f.get("dtype") in VISUAL_DTYPES}
         video_keys = [k for k in self._visual if self._visual[k]["dtype"] == "video" and self._used(k)]
+        if video_keys:  # a bad video_path fails here, not at the first sample
+            _template(self.info, "video_path", self.root, video_key=video_keys[0], chunk_index=0, file_index=0)
         self.episodes = read_episodes(self.root, video_keys)
         self._frames = self._load_tables()
         self.index = EpisodeIndex([len(ep[ACTION]) for ep in self._frames])
@@ -182,8 +201,8 @@ class LeRobotDataset(Dataset):
         out = []
         for ep in self.episodes:
             e = ep["episode_index"]
-            path = self.root / self.data_path.format(chunk_index=ep["data/chunk_index"],
-                                                     file_index=ep["data/file_index"])
+            path = _template(self.info, "data_path", self.root, chunk_index=ep["data/chunk_index"],
+                             file_index=ep["data/file_index"])
             if path not in tables:
                 if not path.is_file():
                     raise ValueError(f"{self.root}: episode {e} points to missing data file {path}")
@@ -196,8 +215,7 @@ class LeRobotDataset(Dataset):
                 raise ValueError(f"{where}: {len(rows)} rows, but meta/episodes says {expected}")
             frames = {k: self._column(rows, k, where) for k in keys}
             for k in (ACTION, STATE):
-                if not np.isfinite(frames[k]).all():
-                    raise ValueError(f"{where}: field {k!r} contains NaN or Inf")
+                check_finite(frames[k], f"field {k!r}", where)
             out.append(frames)
         return out
 
@@ -218,8 +236,8 @@ class LeRobotDataset(Dataset):
             self._cache.move_to_end(cache_key)
             return self._cache[cache_key]
         ep, frames = self.episodes[e], self._frames[e]
-        path = self.root / self.info["video_path"].format(video_key=key, chunk_index=ep[f"videos/{key}/chunk_index"],
-                                                          file_index=ep[f"videos/{key}/file_index"])
+        path = _template(self.info, "video_path", self.root, video_key=key,
+                         chunk_index=ep[f"videos/{key}/chunk_index"], file_index=ep[f"videos/{key}/file_index"])
         wanted = ep[f"videos/{key}/from_timestamp"] + frames["timestamp"].astype(np.float64)
         depth = bool(self.features[key].get("info", {}).get("video.is_depth_map", False))
         decoded = decode_video(path, wanted, tolerance=0.25 / self.fps, gray16=depth,

@@ -29,7 +29,7 @@ from torch.utils.data import Dataset
 from tqdm import tqdm
 
 from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged
-from incom.data.stats import RunningStats, load_stats, save_stats
+from incom.data.stats import RunningStats, check_finite, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
 
 ROOT_STATE = "env_states/articulations/fetch"  # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
@@ -56,13 +56,21 @@ def find_h5_files(paths: Sequence[str | Path]) -> list[Path]:
         if p.is_dir():  # hidden names are skipped: incom collect writes ".tmp_*" files until they are complete
             found = sorted(f for f in p.rglob("*.h5") if not any(s.startswith(".") for s in f.relative_to(p).parts))
             if not found:
-                raise ValueError(f"{p}: folder contains no .h5 files")
+                raise ValueError(_no_h5_message(p))
             files += found
         elif p.is_file():
             files.append(p)
         else:
             raise ValueError(f"{p}: no such file or folder")
     return files
+
+
+def _no_h5_message(folder: Path) -> str:
+    """Why a folder holds no demos; make_dataset comes here for a LeRobot folder only if meta/info.json is absent."""
+    if any(folder.glob("data/chunk-*/*.parquet")) or any(folder.glob("videos/*/chunk-*/*.mp4")):
+        return (f"{folder}: no meta/info.json, though its data/ or videos/ look like a LeRobot v3 dataset "
+                "(copy its meta/ folder too)")
+    return f"{folder}: folder contains no .h5 files (nor meta/info.json of a LeRobot v3 dataset)"
 
 
 def _read_sidecar(path: Path) -> tuple[dict[str, dict] | None, str]:
@@ -353,7 +361,8 @@ class ManiSkillH5Dataset(Dataset):
     def _load(self, index: int) -> dict[str, torch.Tensor]:
         e, t = self.index.locate(index)
         ep = self.episodes[e]
-        where = f"{self.files[ep.file]} {ep.key} step {t}"
+        episode = f"{self.files[ep.file]} {ep.key}"
+        where = f"{episode} step {t}"
         lo, hi = window_bounds(t, ep.length, self.history, self.horizon)
         try:
             raw = self._read_obs(ep, t)
@@ -367,6 +376,9 @@ class ManiSkillH5Dataset(Dataset):
                                  cameras=self.cameras, root_pose=root)
         except ValueError as ex:
             raise ValueError(f"{where}: {ex}") from ex
+        # checked per sample too, since stats loaded from a checkpoint never read the demos
+        check_finite(sample["proprio"][None], "proprio (obs/agent, obs/extra)", episode, first_step=t)
+        check_finite(chunk, "actions", episode, first_step=lo)
         sample.update(split_window(chunk, t, ep.length, self.history, self.horizon, pad=self.pad))
         out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
         out["episode_index"], out["step"] = torch.tensor(e), torch.tensor(t)
@@ -377,16 +389,23 @@ class ManiSkillH5Dataset(Dataset):
         """Action min/max and proprio mean/std over every sampled step, streamed one episode at a time."""
         acc = RunningStats()
         for ep in tqdm(self.episodes, desc="normalisation stats", disable=not progress):
-            where = f"{self.files[ep.file]} {ep.key}"
-            try:
-                g = self._file(ep.file)[ep.key]
-                obs = g["obs"]
-                parts = [obs["agent"]["qpos"][: ep.length], obs["agent"]["qvel"][: ep.length]]
-                parts += [obs["extra"][p][: ep.length].reshape(ep.length, -1) for p, _ in self._layout["extra"]]
-                acc.update(g["actions"][:], np.concatenate([np.asarray(p, np.float64) for p in parts], axis=1))
-            except _H5_ERRORS as ex:
-                raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
+            parts = self._stat_parts(ep)
+            for name, values in parts.items():
+                check_finite(values, name, f"{self.files[ep.file]} {ep.key}")
+            acc.update(parts.pop("actions"), np.concatenate([np.asarray(p, np.float64) for p in parts.values()], 1))
         return acc.result()
+
+    def _stat_parts(self, ep: _Episode) -> dict[str, np.ndarray]:
+        """The episode's actions, then its proprio parts, by h5 path (so a NaN error can name the dataset)."""
+        try:
+            g = self._file(ep.file)[ep.key]
+            obs = g["obs"]
+            parts = {"actions": g["actions"][:]}
+            parts |= {f"obs/agent/{k}": obs["agent"][k][: ep.length] for k in ("qpos", "qvel")}
+            return parts | {f"obs/extra/{p}": obs["extra"][p][: ep.length].reshape(ep.length, -1)
+                            for p, _ in self._layout["extra"]}
+        except _H5_ERRORS as ex:
+            raise ValueError(f"{self.files[ep.file]} {ep.key}: cannot read, corrupt or truncated file ({ex})") from ex
 
     def save_stats(self, path: str | Path, stats: dict | None = None) -> dict[str, np.ndarray]:
         """Compute (unless given) and write the stats JSON; returns the stats."""

@@ -37,9 +37,18 @@ def make_raw(task: str, *, render: bool = True, **kw):
     return gym.make(GYM_IDS[resolve_task(task)], control_mode="pd_joint_delta_pos", **kw)
 
 
-def make(task: str, *, seed: int | None = None, n_points: int = 1024, render: bool = True, **kw):
-    """An :class:`IncomEnv` for a lite task ("pick", "HabLitePick-v0", ...) or ``"mshab:<task>/<subtask>"``."""
+def make(task: str, *, seed: int | None = None, n_points: int = 1024, render: bool = True,
+         camera_size: int | None = None, **kw):
+    """An :class:`IncomEnv` for a lite task ("pick", "HabLitePick-v0", ...) or ``"mshab:<task>/<subtask>"``.
+
+    ``camera_size``: render every camera at S x S (ManiSkill's ``sensor_configs``) instead of its default size,
+    e.g. the size a policy reads, so nothing is rendered bigger only to be resized."""
     from incom.envs.wrapper import IncomEnv
+
+    if camera_size is not None:
+        if camera_size < 8:
+            raise ValueError(f"camera_size must be >= 8 pixels, got {camera_size}")
+        kw.setdefault("sensor_configs", {"width": camera_size, "height": camera_size})
 
     if task.startswith("mshab:"):
         from incom.envs.mshab import make_mshab

@@ -14,15 +14,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from incom.config import TypedConfig, ranged
 from incom.model.sinkhorn import sinkhorn
 from incom.model.tokens import TokenSet
 
 
 @dataclass
-class DARMConfig:
-    refine_hidden: int = 8
-    sinkhorn_eps: float = 0.05  # C = 1 - softmax(A_geo) lies in [0, 1]; eps 0.05 keeps a peaked prior peaked
-    sinkhorn_iters: int = 20
+class DARMConfig(TypedConfig):
+    refine_hidden: int = ranged(8, lo=1)
+    # C = 1 - softmax(A_geo) lies in [0, 1]; eps 0.05 keeps a peaked prior peaked
+    sinkhorn_eps: float = ranged(0.05, lo=0, lo_open=True)
+    sinkhorn_iters: int = ranged(20, lo=1)
     geometric_regulariser: bool = True
 
 

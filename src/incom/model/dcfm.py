@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from incom.layout import ActionLayout
+from incom.model.dcfm_plan import euler_plan
 from incom.model.flow import time_embedding
 
 MODES = ("dcfm", "shared", "sequential", "unidirectional")
@@ -172,6 +173,10 @@ class DCFMDecoder(nn.Module):
         kv = {id(b): [tuple(map(rep, kv)) for kv in project_kv_blocks([blk.cross_attn for blk in b.blocks], cond)]
               for b in self.branches()}
         return {"cond": rep(cond), "mask": rep(cond_mask), "kv": kv}
+
+    def euler_plan(self, ctx: dict, steps: int, glob: torch.Tensor | None):
+        """All K Euler steps' velocity calls as one batched plan (``dcfm_plan``), or None where it does not apply."""
+        return euler_plan(self, ctx, steps, glob)
 
     def forward(self, a_t, t, cond, cond_mask, ctx: dict | None = None, glob: torch.Tensor | None = None):
         ctx = ctx if ctx is not None else self.prepare(cond, cond_mask)

@@ -87,16 +87,24 @@ class FlowHead(nn.Module):
         B = cond.shape[0]
         a = noise if noise is not None else self.temperature * torch.randn(
             B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
-        kw = glob_kwargs(glob)
-        if hasattr(self.net, "prepare"):
-            kw["ctx"] = self.net.prepare(cond, cond_mask)
+        step = self._velocity_net(cond, cond_mask, glob)
         dt = 1.0 / self.steps
         for i in range(self.steps):
-            t = torch.full((B,), i * dt, device=cond.device)
-            out = self.net(a, t, cond, cond_mask, **kw)
+            out = step(i, a)
             v = out if self.prediction == "velocity" else (out - a) / (1 - i * dt)  # t < 1 at every Euler step
             a = a + dt * v
         return a
+
+    def _velocity_net(self, cond, cond_mask, glob):
+        """``step(i, a_t)`` = the net at Euler time i / K: the net's own plan for a whole chunk when it has one."""
+        kw = glob_kwargs(glob)
+        if hasattr(self.net, "prepare"):
+            kw["ctx"] = self.net.prepare(cond, cond_mask)
+        plan = self.net.euler_plan(kw["ctx"], self.steps, glob) if hasattr(self.net, "euler_plan") else None
+        if plan is not None:
+            return plan
+        dt, B = 1.0 / self.steps, cond.shape[0]
+        return lambda i, a: self.net(a, torch.full((B,), i * dt, device=cond.device), cond, cond_mask, **kw)
 
 
 def glob_kwargs(glob: torch.Tensor | None) -> dict:

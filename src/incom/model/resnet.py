@@ -12,15 +12,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from incom.config import TypedConfig, ranged
+
 
 @dataclass
-class ResNetConfig:
-    widths: tuple[int, ...] = (64, 128, 256, 512)  # ResNet-18
-    blocks: tuple[int, ...] = (2, 2, 2, 2)
-    image_size: int = 128  # views are resized to image_size² (Fetch's cameras are 128²)
+class ResNetConfig(TypedConfig):
+    widths: tuple[int, ...] = ranged((64, 128, 256, 512), lo=1)  # ResNet-18
+    blocks: tuple[int, ...] = ranged((2, 2, 2, 2), lo=1)
+    image_size: int = ranged(128, lo=1)  # views are resized to image_size² (Fetch's cameras are 128²)
     stem_pool: bool = True  # ResNet's 3x3/2 max-pool after the 7x7/2 stem
-    depth_max: float = 4.0  # metres mapped to 1.0; farther is clamped
-    groups: int = 8  # GroupNorm groups
+    depth_max: float = ranged(4.0, lo=0, lo_open=True)  # metres mapped to 1.0; farther is clamped
+    groups: int = ranged(8, lo=1)  # GroupNorm groups
 
 
 def rgbd_views(images: torch.Tensor, depth: torch.Tensor | None, size: int, depth_max: float) -> torch.Tensor:

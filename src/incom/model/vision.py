@@ -8,6 +8,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from incom.config import TypedConfig, ranged
 from incom.data.pointcloud import backproject
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
@@ -16,22 +17,23 @@ HF_ID = "facebook/dinov2-base"  # download it once (huggingface-cli download fac
 
 
 @dataclass
-class VisionConfig:
+class VisionConfig(TypedConfig):
     """Backbone architecture (so a saved policy rebuilds without the weights folder) and fine-tuning mode."""
 
-    hidden_size: int = 192
-    num_layers: int = 6
-    num_heads: int = 3
-    mlp_ratio: int = 4
-    patch_size: int = 14
-    image_size: int = 112
-    levels: tuple[int, int, int] = (2, 4, 6)  # shallow, mid, deep (hidden_states index; 0 = embeddings)
+    hidden_size: int = ranged(192, lo=1)
+    num_layers: int = ranged(6, lo=1)
+    num_heads: int = ranged(3, lo=1)
+    mlp_ratio: int = ranged(4, lo=1)
+    patch_size: int = ranged(14, lo=1)
+    image_size: int = ranged(112, lo=1)
+    # shallow, mid, deep (hidden_states index; 0 = embeddings)
+    levels: tuple[int, int, int] = ranged((2, 4, 6), lo=0)
     pretrained_path: str | None = None  # local folder of facebook/dinov2-base; None = random init
     finetune: str = "lora"  # lora (rsLoRA, paper) | full | frozen
-    lora_r: int = 16
-    lora_alpha: int = 16
-    lora_dropout: float = 0.1
-    fallback_depth: float = 1.0  # metres along the ray where a patch has no valid depth
+    lora_r: int = ranged(16, lo=1)
+    lora_alpha: int = ranged(16, lo=1)
+    lora_dropout: float = ranged(0.1, lo=0, hi=1)
+    fallback_depth: float = ranged(1.0, lo=0, lo_open=True)  # metres along a ray where a patch has no depth
 
 
 PAPER_VISION = VisionConfig(hidden_size=768, num_layers=12, num_heads=12, image_size=224, levels=(4, 8, 12))

@@ -7,6 +7,7 @@ every layer); one decoder layer, as the original effectively used (lerobot's not
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -14,11 +15,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from incom.batch import Batch
-from incom.config import PolicyConfig
+from incom.batch import Batch, BatchSpec
+from incom.config import PolicyConfig, ranged
 from incom.model.resnet import ResNetConfig, RGBDResNet, rgbd_views
 from incom.policies.base import Policy, register_policy
-from incom.policies.dp import history_features, masked_mean, validate_without_points
+from incom.policies.dp import history_features, masked_mean
 
 
 def sine_1d(n: int, dim: int, device: torch.device) -> torch.Tensor:
@@ -65,16 +66,21 @@ class TemporalEnsembler:
 @dataclass
 class ACTConfig(PolicyConfig):
     vision: ResNetConfig = field(default_factory=ResNetConfig)
-    dim_model: int = 512
-    n_heads: int = 8
-    dim_feedforward: int = 3200
-    n_encoder_layers: int = 4
-    n_decoder_layers: int = 1
-    n_vae_encoder_layers: int = 4
-    latent_dim: int = 32
-    dropout: float = 0.1
-    kl_weight: float = 10.0
-    ensemble_coeff: float = 0.01  # m in exp(-m i)
+    dim_model: int = ranged(512, lo=1)
+    n_heads: int = ranged(8, lo=1)
+    dim_feedforward: int = ranged(3200, lo=1)
+    n_encoder_layers: int = ranged(4, lo=1)
+    n_decoder_layers: int = ranged(1, lo=1)
+    n_vae_encoder_layers: int = ranged(4, lo=1)
+    latent_dim: int = ranged(32, lo=1)
+    dropout: float = ranged(0.1, lo=0, hi=1)
+    kl_weight: float = ranged(10.0, lo=0)
+    ensemble_coeff: float = ranged(0.01, lo=0)  # m in exp(-m i)
+
+    def batch_spec(self) -> BatchSpec:
+        """Images at the ResNet's size (depth optional: zeros = "no depth"); never points or camera geometry."""
+        return dataclasses.replace(super().batch_spec(), needs_points=False, needs_images=True,
+                                   image_size=self.vision.image_size)
 
 
 def _encoder(c: ACTConfig, layers: int) -> nn.TransformerEncoder:
@@ -120,9 +126,6 @@ class ACTPolicy(Policy):
                              n_vae_encoder_layers=2)
         raise ValueError(f"act: unknown preset {preset!r}; use 'tiny' or 'paper'")
 
-    def validate(self, batch: Batch, *, train: bool = False) -> int:
-        return validate_without_points(self, batch, train)
-
     def reset(self) -> None:
         self.ensembler.reset()
 
@@ -154,7 +157,7 @@ class ACTPolicy(Policy):
         return self.action_head(out)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict]:
-        self.validate(batch, train=True)
+        batch = self.prepare_batch(batch, train=True)
         proprio = self.normalizer.normalize_proprio(batch["proprio"])
         target = self.normalizer.normalize_action(batch["actions"])
         mask = batch.get("action_mask")
@@ -165,10 +168,9 @@ class ACTPolicy(Policy):
         loss = l1 + self.config.kl_weight * kld
         return loss, {"loss": loss.item(), "l1": l1.item(), "kld": kld.item()}
 
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
+    def _predict_chunk(self, obs: Batch, generator: torch.Generator | None) -> torch.Tensor:
         """Deterministic: z is the prior mean, so ``generator`` is unused."""
-        B = self.validate(obs)
+        B = len(obs["proprio"])
         proprio = self.normalizer.normalize_proprio(obs["proprio"])
         z = torch.zeros(B, self.config.latent_dim, device=proprio.device)
         return self.normalizer.unnormalize_action(self._decode(obs, proprio, z))

@@ -14,7 +14,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from incom.batch import Batch, validate_batch
+from incom.batch import Batch, cast_floats, validate_batch
 from incom.config import PolicyConfig, from_dict, replace, to_dict
 from incom.normalize import Normalizer
 
@@ -44,11 +44,25 @@ def available_policies() -> list[str]:
     return sorted(_REGISTRY)
 
 
+class NonFiniteActionError(ValueError):
+    """A policy computed NaN/Inf actions; raised instead of returning them (a robot must never get one)."""
+
+
 class Policy(nn.Module, ABC):
-    """``forward(batch) -> (loss, logs)``, ``predict_action_chunk(obs) -> (B, Tp, A)`` in robot units."""
+    """``forward(batch) -> (loss, logs)``, ``predict_action_chunk(obs) -> (B, Tp, A)`` in robot units.
+
+    Subclasses implement ``_predict_chunk``; ``predict_action_chunk`` is the one inference path (validation,
+    dtype cast, finiteness check) and may not be overridden. ``forward`` starts with ``prepare_batch``.
+    """
 
     name: ClassVar[str]
     config_class: ClassVar[type[PolicyConfig]] = PolicyConfig
+
+    def __init_subclass__(cls, **kwargs):
+        super().__init_subclass__(**kwargs)
+        if "predict_action_chunk" in vars(cls):
+            raise TypeError(f"{cls.__name__} overrides predict_action_chunk; implement _predict_chunk instead "
+                            "(the base method validates the obs and refuses non-finite actions)")
 
     def __init__(self, config: PolicyConfig):
         super().__init__()
@@ -71,15 +85,34 @@ class Policy(nn.Module, ABC):
         return cfg
 
     def validate(self, batch: Batch, *, train: bool = False) -> int:
+        """Check ``batch`` against ``config.batch_spec()`` (ValueError naming the field); return its size."""
         return validate_batch(batch, self.config.batch_spec(), train=train)
+
+    def prepare_batch(self, batch: Batch, *, train: bool = False) -> Batch:
+        """``batch`` validated, its float tensors in the model's dtype (a new dict; the caller's is untouched)."""
+        self.validate(batch, train=train)
+        dtype = next((p.dtype for p in self.parameters() if p.is_floating_point()), torch.float32)
+        return cast_floats(batch, dtype)
 
     @abstractmethod
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict]:
         """Training loss (scalar tensor) and a dict of floats/tensors to log."""
 
+    @torch.no_grad()
+    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None, **options) -> torch.Tensor:
+        """(B, Tp, A) actions in the robot's units from ``_predict_chunk`` on the prepared ``obs``.
+
+        Raises ValueError naming the field for a bad ``obs``, and NonFiniteActionError rather than return a
+        NaN/Inf action. ``options`` are policy-specific sampling inputs (InCoM: ``noise``)."""
+        actions = self._predict_chunk(self.prepare_batch(obs), generator, **options)
+        if not torch.isfinite(actions).all():
+            raise NonFiniteActionError(f"{type(self).__name__} computed non-finite actions for this observation; "
+                                       "check that its inputs are in the units the policy was trained on")
+        return actions
+
     @abstractmethod
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
-        """(B, Tp, A) actions in the robot's units."""
+    def _predict_chunk(self, obs: Batch, generator: torch.Generator | None, **options) -> torch.Tensor:
+        """(B, Tp, A) actions for a validated ``obs`` whose floats are in the model's dtype; no grad."""
 
     def reset(self) -> None:
         """Forget per-episode state (none by default)."""

@@ -13,8 +13,8 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from incom.batch import Batch, validate_batch
-from incom.config import PolicyConfig
+from incom.batch import Batch, BatchSpec
+from incom.config import PolicyConfig, ranged
 from incom.model.ddpm import NoiseScheduler, draw_noise
 from incom.model.resnet import ResNetConfig, RGBDEncoder, rgbd_views
 from incom.model.unet1d import ConditionalUnet1D
@@ -39,23 +39,34 @@ def history_features(policy: Policy, batch: Batch) -> torch.Tensor:
     return torch.cat([hist * m, m], dim=-1)
 
 
-def validate_without_points(policy: Policy, batch: Batch, train: bool) -> int:
-    spec = dataclasses.replace(policy.config.batch_spec(), needs_points=False)
-    return validate_batch(batch, spec, train=train)
-
-
 @dataclass
 class DPConfig(PolicyConfig):
     vision: ResNetConfig = field(default_factory=ResNetConfig)
-    num_kp: int = 32  # spatial-softmax keypoints per view (robomimic / DP)
-    view_feature_dim: int = 64
-    down_dims: tuple[int, ...] = (256, 512, 1024)
-    step_embed_dim: int = 128
-    kernel_size: int = 5
-    groups: int = 8
-    num_train_steps: int = 100
-    num_inference_steps: int = 100  # < num_train_steps switches to DDIM
+    num_kp: int = ranged(32, lo=1)  # spatial-softmax keypoints per view (robomimic / DP)
+    view_feature_dim: int = ranged(64, lo=1)
+    down_dims: tuple[int, ...] = ranged((256, 512, 1024), lo=1)
+    step_embed_dim: int = ranged(128, lo=1)
+    kernel_size: int = ranged(5, lo=1)
+    groups: int = ranged(8, lo=1)
+    num_train_steps: int = ranged(100, lo=1)
+    num_inference_steps: int = ranged(100, lo=1)  # < num_train_steps switches to DDIM
     clip_sample: bool = True
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_inference_steps(self)
+
+    def batch_spec(self) -> BatchSpec:
+        """Images at the ResNet's size (depth optional: zeros = "no depth"); never points or camera geometry."""
+        return dataclasses.replace(super().batch_spec(), needs_points=False, needs_images=True,
+                                   image_size=self.vision.image_size)
+
+
+def check_inference_steps(c) -> None:
+    """At build time, not at the first rollout: the sampler takes at most num_train_steps steps."""
+    if c.num_inference_steps > c.num_train_steps:
+        raise ValueError(f"{type(c).__name__}.num_inference_steps must be in [1, num_train_steps = "
+                         f"{c.num_train_steps}], got {c.num_inference_steps}")
 
 
 @register_policy("dp")
@@ -84,9 +95,6 @@ class DiffusionPolicy(Policy):
                             num_kp=16, view_feature_dim=32, down_dims=(64, 128), step_embed_dim=32)
         raise ValueError(f"dp: unknown preset {preset!r}; use 'tiny' or 'paper'")
 
-    def validate(self, batch: Batch, *, train: bool = False) -> int:
-        return validate_without_points(self, batch, train)
-
     def encode_obs(self, batch: Batch) -> torch.Tensor:
         v = self.config.vision
         views = rgbd_views(batch["images"], batch.get("depth"), v.image_size, v.depth_max)
@@ -95,7 +103,8 @@ class DiffusionPolicy(Policy):
         return torch.cat(feats, dim=-1)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict]:
-        B = self.validate(batch, train=True)
+        batch = self.prepare_batch(batch, train=True)
+        B = len(batch["proprio"])
         cond = self.encode_obs(batch)
         x0 = self.normalizer.normalize_action(batch["actions"])
         noise = torch.randn_like(x0)
@@ -104,10 +113,8 @@ class DiffusionPolicy(Policy):
         loss = masked_mean((eps - noise) ** 2, batch.get("action_mask"))
         return loss, {"loss": loss.item()}
 
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
-        B = self.validate(obs)
-        c = self.config
+    def _predict_chunk(self, obs: Batch, generator: torch.Generator | None) -> torch.Tensor:
+        B, c = len(obs["proprio"]), self.config
         cond = self.encode_obs(obs)
         x = draw_noise((B, c.horizon, c.action_dim), generator, cond.device)
         method = "ddpm" if c.num_inference_steps == c.num_train_steps else "ddim"

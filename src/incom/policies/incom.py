@@ -6,13 +6,14 @@ the flow sampler calls only the decoder, K times.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import torch
 from torch import nn
 
-from incom.batch import Batch, BatchSpec, validate_batch
-from incom.config import PolicyConfig, replace
+from incom.batch import Batch, BatchSpec
+from incom.config import PolicyConfig, TypedConfig, ranged, replace
 from incom.model.darm import DARM, DARMConfig
 from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
@@ -31,35 +32,35 @@ DECODERS = ("dcfm", "shared", "sequential", "unidirectional", "dense")
 
 
 @dataclass
-class PointsConfig:
-    n_points: int = 1024
-    voxel_size: float = 0.05
-    channels: tuple[int, int, int] = (32, 64, 128)
-    max_tokens: int | None = 256
+class PointsConfig(TypedConfig):
+    n_points: int = ranged(1024, lo=1)
+    voxel_size: float = ranged(0.05, lo=0, lo_open=True)
+    channels: tuple[int, int, int] = ranged((32, 64, 128), lo=1)
+    max_tokens: int | None = ranged(256, lo=1)
     use_rgb: bool = True
 
 
 @dataclass
 class InComConfig(PolicyConfig):
-    dim: int = 256
+    dim: int = ranged(256, lo=1)
     vision: VisionConfig = field(default_factory=VisionConfig)
     points: PointsConfig = field(default_factory=PointsConfig)
     fusion: str = "darm"
     darm: DARMConfig = field(default_factory=DARMConfig)
-    qformer_queries: int = 32
+    qformer_queries: int = ranged(32, lo=1)
     scale_weights: str = "intent"
-    history_layers: int = 2
-    history_heads: int = 4
+    history_layers: int = ranged(2, lo=1)
+    history_heads: int = ranged(4, lo=1)
     history_tokens: bool = False  # also put the raw action-history tokens into c ("w/o intent modulation")
     # h_t is also a token of c (the paper's c = psi(O_t, a_{t-H:t-1})); False = the history reaches the decoder
     # only through the scale weights, which keeps a policy from copying its last action (causal confusion).
     intent_token: bool = True
     # Which proprio entries the policy reads (None = all); e.g. qpos + tcp pose without the joint velocities.
-    proprio_dims: tuple[int, ...] | None = None
-    kinematic_alpha: float = 1.0  # Eq. 2's balancing coefficient (value not given in the paper)
+    proprio_dims: tuple[int, ...] | None = ranged(None, lo=0)
+    kinematic_alpha: float = ranged(1.0, lo=0)  # Eq. 2's balancing coefficient (value not given in the paper)
     decoder: str = "dcfm"
-    decoder_blocks: int = 4
-    decoder_heads: int = 8
+    decoder_blocks: int = ranged(4, lo=1)
+    decoder_heads: int = ranged(8, lo=1)
     stop_gradient: bool = True
     trend_token: bool = True
     # The decoder also reads the proprio embedding as a global vector (DCFMDecoder docstring); False = token only.
@@ -67,29 +68,36 @@ class InComConfig(PolicyConfig):
     # Every DCFM block modulated (adaLN-Zero) by flow time + the proprio and intent embeddings (DCFMDecoder docstring);
     # the dense head adds the same vector to its queries.
     adaln: bool = False
-    flow_samples: int = 1  # (t, noise) draws per encoded observation in training (FlowHead docstring)
-    flow_steps: int = 10
+    flow_samples: int = ranged(1, lo=1)  # (t, noise) draws per encoded observation in training (FlowHead)
+    flow_steps: int = ranged(10, lo=1)
     # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (plain
     # flow-matching sampling; the paper says nothing else) by default; the CPU quick start uses 0.
-    flow_temperature: float = 1.0
+    flow_temperature: float = ranged(1.0, lo=0)
     # What DCFM outputs: the paper's velocity, or the clean chunk (x-prediction; FlowHead docstring).
     flow_prediction: str = "velocity"
-    lambda_scale: float = 1.0
-    lambda_align: float = 0.01
-    lambda_ent: float = 0.1
+    lambda_scale: float = ranged(1.0, lo=0)
+    lambda_align: float = ranged(0.01, lo=0)
+    lambda_ent: float = ranged(0.1, lo=0)
 
     def __post_init__(self):
+        super().__post_init__()
         for name, value, allowed in (("scale_weights", self.scale_weights, SCALE_WEIGHTS),
                                      ("fusion", self.fusion, FUSIONS), ("decoder", self.decoder, DECODERS),
                                      ("flow_prediction", self.flow_prediction, PREDICTIONS)):
             if value not in allowed:
                 raise ValueError(f"InComConfig.{name} must be one of {allowed}, got {value!r}")
         if self.proprio_dims is not None:
-            self.proprio_dims = tuple(self.proprio_dims)  # JSON gives a list
             bad = [i for i in self.proprio_dims if not 0 <= i < self.proprio_dim]
             if bad or not self.proprio_dims or len(set(self.proprio_dims)) != len(self.proprio_dims):
                 raise ValueError(f"InComConfig.proprio_dims must be distinct indices in [0, {self.proprio_dim}), "
                                  f"got {self.proprio_dims}")
+
+    def batch_spec(self) -> BatchSpec:
+        """Points (+ colours with ``points.use_rgb``), images and the camera geometry DARM places patches with;
+        depth optional (patches without it sit at ``vision.fallback_depth``)."""
+        return dataclasses.replace(super().batch_spec(), needs_points=True, needs_point_rgb=self.points.use_rgb,
+                                   needs_images=True, needs_camera_geometry=True,
+                                   image_size=self.vision.image_size, n_points=self.points.n_points)
 
 
 PRESETS = {
@@ -148,14 +156,6 @@ class InComPolicy(Policy):
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
-    def validate(self, batch: Batch, *, train: bool = False) -> int:
-        spec: BatchSpec = self.config.batch_spec()
-        B = validate_batch(batch, spec, train=train)
-        for key in ("intrinsics", "cam_to_base"):
-            if key not in batch:
-                raise ValueError(f"batch is missing {key!r}: DARM places 2D patches in 3D with the camera geometry")
-        return B
-
     def _normalized(self, batch: Batch) -> dict:
         """New tensors only: the caller's batch is never modified."""
         B, H = batch["action_history"].shape[:2]
@@ -221,7 +221,7 @@ class InComPolicy(Policy):
 
     # --- training ----------------------------------------------------------------------------------------
     def forward(self, batch: Batch, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
-        self.validate(batch, train=True)
+        batch = self.prepare_batch(batch, train=True)
         c = self.config
         norm = self._normalized(batch)
         enc = self.encode(batch, norm)
@@ -246,10 +246,8 @@ class InComPolicy(Policy):
         return total, logs
 
     # --- inference -----------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None,
-                             noise: torch.Tensor | None = None) -> torch.Tensor:
-        self.validate(obs)
+    def _predict_chunk(self, obs: Batch, generator: torch.Generator | None,
+                       noise: torch.Tensor | None = None) -> torch.Tensor:
         enc = self.encode(obs, self._normalized(obs))
         self.last_scale_weights = enc["w"].detach()
         actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise, glob=enc["glob"])

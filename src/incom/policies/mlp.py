@@ -14,21 +14,22 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from incom.batch import Batch, validate_batch
-from incom.config import PolicyConfig
+from incom.batch import Batch, BatchSpec
+from incom.config import PolicyConfig, ranged
 from incom.policies.base import Policy, register_policy
 from incom.policies.dp import history_features, masked_mean
 
 
 @dataclass
 class MLPConfig(PolicyConfig):
-    hidden: int = 512
-    layers: int = 3  # hidden layers
-    proprio_dim: int = 37  # our Fetch suite's proprio (qpos, qvel, tcp pose); taken from the data at training
+    hidden: int = ranged(512, lo=1)
+    layers: int = ranged(3, lo=1)  # hidden layers
+    # our Fetch suite's proprio (qpos, qvel, tcp pose); taken from the data at training
+    proprio_dim: int = ranged(37, lo=1)
 
-    def __post_init__(self):
-        if self.hidden < 1 or self.layers < 1:
-            raise ValueError(f"MLPConfig: hidden and layers must be >= 1, got {self.hidden}, {self.layers}")
+    def batch_spec(self) -> BatchSpec:
+        """Proprio + action history only: no images, depth, points or camera geometry."""
+        return dataclasses.replace(super().batch_spec(), needs_points=False, needs_images=False)
 
 
 def mlp(sizes: list[int]) -> nn.Sequential:
@@ -54,10 +55,6 @@ class MLPPolicy(Policy):
             raise ValueError(f"mlp: unknown preset {preset!r}; use 'tiny' or 'paper'")
         return MLPConfig()  # the floor is the same network at every scale
 
-    def validate(self, batch: Batch, *, train: bool = False) -> int:
-        spec = dataclasses.replace(self.config.batch_spec(), needs_points=False, needs_images=False)
-        return validate_batch(batch, spec, train=train)
-
     def _chunk(self, batch: Batch) -> torch.Tensor:
         """Normalised chunk (B, Tp, A)."""
         x = torch.cat([self.normalizer.normalize_proprio(batch["proprio"].float()),
@@ -65,12 +62,10 @@ class MLPPolicy(Policy):
         return self.net(x).view(-1, self.config.horizon, self.config.action_dim)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict]:
-        self.validate(batch, train=True)
+        batch = self.prepare_batch(batch, train=True)
         target = self.normalizer.normalize_action(batch["actions"].float())
         loss = masked_mean((self._chunk(batch) - target) ** 2, batch.get("action_mask"))
         return loss, {"loss/mse": loss.detach()}
 
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
-        self.validate(obs)
+    def _predict_chunk(self, obs: Batch, generator: torch.Generator | None) -> torch.Tensor:
         return self.normalizer.unnormalize_action(self._chunk(obs).clamp(-1, 1))

@@ -16,32 +16,43 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from incom.batch import Batch, validate_batch
-from incom.config import PolicyConfig
+from incom.batch import Batch, BatchSpec
+from incom.config import PolicyConfig, ranged
 from incom.model.ddpm import NoiseScheduler, draw_noise
 from incom.model.pointnet import PointNet
 from incom.model.unet1d import ConditionalUnet1D
 from incom.policies.base import Policy, register_policy
-from incom.policies.dp import history_features, masked_mean
+from incom.policies.dp import check_inference_steps, history_features, masked_mean
+
+WBVIMA_POINTS = 1024  # points per fused cloud the pipelines give WB-VIMA (its PointNet pools any count)
 
 
 @dataclass
 class WBVIMAConfig(PolicyConfig):
-    point_hidden_dim: int = 256
-    point_hidden_depth: int = 2
+    point_hidden_dim: int = ranged(256, lo=1)
+    point_hidden_depth: int = ranged(2, lo=0)
     point_low: tuple[float, ...] = (-1.0, -2.0, -0.5)  # metres, base frame: the box mapped to [-1, 1]
     point_high: tuple[float, ...] = (3.0, 2.0, 2.5)
-    embed_dim: int = 256
-    n_layers: int = 2
-    n_heads: int = 8
-    dropout: float = 0.1
-    down_dims: tuple[int, ...] = (64, 128)
-    step_embed_dim: int = 128
-    kernel_size: int = 5
-    groups: int = 8
-    num_train_steps: int = 100
-    num_inference_steps: int = 16
+    embed_dim: int = ranged(256, lo=1)
+    n_layers: int = ranged(2, lo=1)
+    n_heads: int = ranged(8, lo=1)
+    dropout: float = ranged(0.1, lo=0, hi=1)
+    down_dims: tuple[int, ...] = ranged((64, 128), lo=1)
+    step_embed_dim: int = ranged(128, lo=1)
+    kernel_size: int = ranged(5, lo=1)
+    groups: int = ranged(8, lo=1)
+    num_train_steps: int = ranged(100, lo=1)
+    num_inference_steps: int = ranged(16, lo=1)
     clip_sample: bool = True
+
+    def __post_init__(self):
+        super().__post_init__()
+        check_inference_steps(self)
+
+    def batch_spec(self) -> BatchSpec:
+        """A point cloud (colours optional: zeros when absent); never images, depth or camera geometry."""
+        return dataclasses.replace(super().batch_spec(), needs_points=True, needs_images=False,
+                                   n_points=WBVIMA_POINTS)
 
 
 @register_policy("wbvima")
@@ -79,10 +90,6 @@ class WBVIMAPolicy(Policy):
             return WBVIMAConfig(point_hidden_dim=64, embed_dim=96, n_heads=4, down_dims=(32, 64), step_embed_dim=32)
         raise ValueError(f"wbvima: unknown preset {preset!r}; use 'tiny' or 'paper'")
 
-    def validate(self, batch: Batch, *, train: bool = False) -> int:
-        spec = dataclasses.replace(self.config.batch_spec(), needs_images=False)
-        return validate_batch(batch, spec, train=train)
-
     def encode_obs(self, batch: Batch) -> torch.Tensor:
         """The readout token after the transformer: (B, embed_dim)."""
         c = self.config
@@ -102,7 +109,8 @@ class WBVIMAPolicy(Policy):
         return torch.cat([obs_feat, base.flatten(1)], dim=-1)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict]:
-        B = self.validate(batch, train=True)
+        batch = self.prepare_batch(batch, train=True)
+        B = len(batch["proprio"])
         feat = self.encode_obs(batch)
         a = self.normalizer.normalize_action(batch["actions"])
         base, arm = a[..., self.base_idx], a[..., self.arm_idx]
@@ -123,10 +131,8 @@ class WBVIMAPolicy(Policy):
         arm = s.sample(lambda x, t: self.arm_head(x, t, cond), arm_noise, c.num_inference_steps, "ddim")
         return base, arm
 
-    @torch.no_grad()
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None) -> torch.Tensor:
-        B = self.validate(obs)
-        c = self.config
+    def _predict_chunk(self, obs: Batch, generator: torch.Generator | None) -> torch.Tensor:
+        B, c = len(obs["proprio"]), self.config
         feat = self.encode_obs(obs)
         base_noise = draw_noise((B, c.horizon, len(self.base_idx)), generator, feat.device)
         arm_noise = draw_noise((B, c.horizon, len(self.arm_idx)), generator, feat.device)

@@ -12,6 +12,28 @@ from incom.history import ActionHistory
 PER_CAMERA_KEYS = ("images", "depth", "intrinsics", "cam_to_base")
 CONTROL_KEYS = ("executed_actions", "reset")
 SERVER_KEYS = ("action_history", "history_mask")  # the server owns these (per connection)
+IMAGE_KEYS, POINT_KEYS = ("images", "depth"), ("point_cloud", "point_rgb", "point_mask")
+
+
+def largest_obs_bytes(n_cameras: int, side: int, n_points: int, proprio_dim: int, action_dim: int) -> int:
+    """Bytes of the largest valid request (the server's frame cap is derived from it).
+
+    Counted: ``side`` x ``side`` uint8 RGB + float32 depth per camera, ``n_points`` float32 points + colours +
+    mask, float64 camera matrices and proprio, 1024 float64 executed actions.
+    """
+    cams = n_cameras * (side * side * (3 + 4) + (9 + 16) * 8)
+    return cams + n_points * (2 * 3 * 4 + 1) + proprio_dim * 8 + 1024 * action_dim * 8
+
+
+def _check_size(key: str, value, max_side: int | None, max_points: int | None) -> None:
+    """Refuse oversized images / clouds before copying them (an array, or a ``{camera: array}`` map)."""
+    for arr in value.values() if isinstance(value, dict) else (value,):
+        shape = getattr(arr, "shape", ())
+        if max_side and key in IMAGE_KEYS and len(shape) >= 2 and max(shape[-2:]) > max_side:
+            raise ValueError(f"obs[{key!r}] has shape {shape}: images are limited to {max_side} px a side")
+        if max_points and key in POINT_KEYS and len(shape) >= 1 and shape[0] > max_points:
+            raise ValueError(f"obs[{key!r}] has {shape[0]} points, more than the limit {max_points}; "
+                             "subsample to the metadata's n_points")
 
 
 def _stack_cameras(key: str, value, cameras: tuple[str, ...]) -> np.ndarray:
@@ -26,7 +48,7 @@ def _stack_cameras(key: str, value, cameras: tuple[str, ...]) -> np.ndarray:
 
 def _to_tensor(key: str, value) -> torch.Tensor:
     if not isinstance(value, np.ndarray):
-        raise ValueError(f"obs[{key!r}] must be a numpy array, got {type(value).__name__}")
+        raise ValueError(f"obs[{key!r}] must be a numpy array, got {type(value).__name__}")  # noqa: TRY004
     if value.dtype.kind not in "biuf":
         raise ValueError(f"obs[{key!r}] has unsupported dtype {value.dtype}")
     t = torch.from_numpy(np.array(value))  # copy: received buffers are read-only
@@ -34,14 +56,16 @@ def _to_tensor(key: str, value) -> torch.Tensor:
 
 
 def build_batch(obs, history: ActionHistory, cameras: tuple[str, ...], *, n_points: int,
-                needs_points: bool, seed: int = 0) -> Batch:
+                needs_points: bool, seed: int = 0, max_side: int | None = None,
+                max_points: int | None = None) -> Batch:
     """Request dict -> batch with batch dim 1; raises ValueError naming the bad field.
 
     Per-camera fields may be a ``(V, ...)`` array in ``cameras`` order or a ``{camera: array}`` dict. When the
     policy needs points and the request has none, they are fused from depth + intrinsics + cam_to_base.
+    ``max_side`` / ``max_points`` (None: no limit) cap image sides and cloud sizes, checked before any copy.
     """
     if not isinstance(obs, dict):
-        raise ValueError(f"request must be a map of arrays, got {type(obs).__name__}")
+        raise ValueError(f"request must be a map of arrays, got {type(obs).__name__}")  # noqa: TRY004
     unknown = sorted(set(obs) - set(OBS_KEYS) - set(CONTROL_KEYS))
     if unknown:
         raise ValueError(f"request has unknown field(s) {unknown}; known: {sorted(OBS_KEYS + CONTROL_KEYS)}")
@@ -53,6 +77,7 @@ def build_batch(obs, history: ActionHistory, cameras: tuple[str, ...], *, n_poin
     for key, value in obs.items():
         if key in CONTROL_KEYS:
             continue
+        _check_size(key, value, max_side, max_points)
         if key in PER_CAMERA_KEYS:
             value = _stack_cameras(key, value, cameras)
         batch[key] = _to_tensor(key, value)

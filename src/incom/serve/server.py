@@ -1,38 +1,45 @@
 """``incom serve``: a trained policy behind a WebSocket + msgpack endpoint (openpi-style wire format).
 
 Protocol (details in docs/serving.md): on connect the server sends a metadata map; each request is an obs map
-(numpy arrays, schema of ``incom.batch`` without the batch dim) plus optional ``executed_actions (k, A)``; each
-reply is ``{"actions": (Tp, A) float32, "server_timing": {...}}`` or ``{"error": "..."}``. ``{"reset": true}``
-clears the connection's action history. One model serves all connections: requests are processed on one worker
-thread (the event loop only does I/O) and model calls are serialised with a lock (on one CPU/GPU, batching
-small requests buys little and couples clients' latencies).
+(numpy arrays, schema of ``incom.batch`` without the batch dim) plus optional ``executed_actions (k, A)``;
+each reply is ``{"actions": (Tp, A) float32, "server_timing": {...}}`` or ``{"error": "..."}``.
+``{"reset": true}`` clears the connection's action history. One model serves all connections: requests are
+processed on one worker thread (the event loop only does I/O) and model calls are serialised with a lock (on
+one CPU/GPU, batching small requests buys little and couples clients' latencies).
+
+Hardening: frames above ``max_frame_bytes`` are refused from their header (close 1009); frames are decoded
+on a thread of their own, never on the event loop; handshakes carrying an ``Origin`` header (browsers) are
+refused unless allowed; with a token set, handshakes must carry it.
 """
 
 from __future__ import annotations
 
 import asyncio
+import hmac
+import ipaddress
 import logging
+import os
 import signal
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
 from http import HTTPStatus
 from pathlib import Path
+from typing import Self
 
 import numpy as np
 import torch
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
-from incom.config import point_count
 from incom.history import ActionHistory
 from incom.policies.base import Policy
-from incom.serve.obs import build_batch
-from incom.serve.wire import packb, unpackb
+from incom.serve.obs import build_batch, largest_obs_bytes
+from incom.serve.wire import TOKEN_ENV, packb, unpack_request
 
 log = logging.getLogger("incom.serve")
-DEFAULT_IMAGE_SIZE, DEFAULT_POINTS = 128, 1024
-MAX_FRAME = 256 * 2**20  # an observation is ~0.25 MiB at the tiny preset; larger frames are refused (close 1009)
+DEFAULT_IMAGE_SIZE = 128  # the warm-up obs's image size for a policy that fixes none
+MIN_IMAGE_SIDE = 1280  # a 720p camera frame: clients may send their cameras' size, the policy resizes
 
 
 def resolve_policy_dir(run: str | Path) -> Path:
@@ -41,32 +48,26 @@ def resolve_policy_dir(run: str | Path) -> Path:
     return latest_policy_dir(run)
 
 
-def _config_value(config, names: tuple[str, ...], default):
-    """First attribute found among dotted ``names`` in the (policy-specific) config, else ``default``."""
-    for name in names:
-        obj = config
-        for part in name.split("."):
-            obj = getattr(obj, part, None)
-        if obj is not None:
-            return obj
-    return default
-
-
 class PolicyServer:
     """Holds one policy; ``process(history, msg)`` turns a decoded message into a reply (no I/O).
 
     ``image_size`` in the metadata is the model's input size (the policy resizes other sizes itself).
+    ``max_frame_bytes`` / ``max_image_side`` bound a request (None: derived, see the properties).
     """
 
-    def __init__(self, policy: Policy, *, seed: int = 0):
+    def __init__(self, policy: Policy, *, seed: int = 0, max_frame_bytes: int | None = None,
+                 max_image_side: int | None = None):
         self.policy = policy.eval()
         self.spec = policy.config.batch_spec()
-        cfg = policy.config
-        self.image_size = int(_config_value(cfg, ("image_size", "vision.image_size", "img_size"), DEFAULT_IMAGE_SIZE))
-        self.n_points = point_count(cfg, DEFAULT_POINTS)
+        # Sizes of the dummy warm-up obs and of fused clouds; the metadata states the spec's own (maybe None).
+        self.image_size = DEFAULT_IMAGE_SIZE if self.spec.image_size is None else self.spec.image_size
+        self.n_points = self.spec.cloud_points
         self._lock = threading.Lock()  # one model: inference calls are serialised
         # One worker thread: torch ops from one thread use one OpenMP team (each calling thread gets its own).
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="incom-infer")
+        # Decoding has its own thread: a big frame neither blocks the event loop nor queues behind inference.
+        self._decoder = ThreadPoolExecutor(1, thread_name_prefix="incom-decode")
+        self._max_frame_bytes, self._max_image_side = max_frame_bytes, max_image_side
         self._generator = torch.Generator(device=policy.device).manual_seed(seed)
         self.metadata = {
             "type": "metadata",
@@ -77,13 +78,39 @@ class PolicyServer:
             "history": self.spec.history,
             "proprio_dim": self.spec.proprio_dim,
             "cameras": list(self.spec.cameras),
-            "image_size": [self.image_size, self.image_size],
-            "n_points": self.n_points,
-            "needs_points": self.spec.needs_points,
-            "needs_images": self.spec.needs_images,
+            # The input contract exactly as the policy declares it (incom.batch.BatchSpec).
+            "image_size": None if self.spec.image_size is None else [self.spec.image_size] * 2,
+            "n_points": self.spec.n_points,
+            **{f"needs_{k}": getattr(self.spec, f"needs_{k}")
+               for k in ("points", "point_rgb", "images", "depth", "camera_geometry")},
             "normalizer": policy.normalizer.stats(),
             "history_rule": "server-side per connection; append with 'executed_actions', clear with 'reset'",
         }
+
+    @property
+    def max_image_side(self) -> int:
+        """Largest image / depth side accepted: 4x the model's input or MIN_IMAGE_SIDE, whichever is more."""
+        return self._max_image_side or max(4 * self.image_size, MIN_IMAGE_SIDE)
+
+    @property
+    def max_points(self) -> int:
+        """Points accepted per cloud: 4x what the policy reads (clients need not subsample exactly)."""
+        return 4 * self.n_points
+
+    @property
+    def max_frame_bytes(self) -> int:
+        """Frame cap unless set: the largest valid observation x2 (float64 depth, framing) + 1 MiB."""
+        if self._max_frame_bytes:
+            return self._max_frame_bytes
+        s = self.spec
+        need = largest_obs_bytes(max(len(s.cameras), 1), self.max_image_side, self.max_points,
+                                 s.proprio_dim or 1024, s.action_dim)
+        return 2 * need + 2**20
+
+    def limits(self) -> dict:
+        """The request bounds, sent with the metadata so that clients can check before sending."""
+        return {"max_frame_bytes": self.max_frame_bytes, "max_image_side": self.max_image_side,
+                "max_points": self.max_points}
 
     def new_history(self) -> ActionHistory:
         return ActionHistory(self.spec.history, self.spec.action_dim)
@@ -104,7 +131,7 @@ class PolicyServer:
     def prepare(self, history: ActionHistory, msg) -> tuple[dict | None, dict | None]:
         """Apply control fields; return (batch, None) to infer, or (None, reply) to answer at once."""
         if not isinstance(msg, dict):
-            raise ValueError(f"request must be a map, got {type(msg).__name__}")
+            raise ValueError(f"request must be a map, got {type(msg).__name__}")  # noqa: TRY004
         if msg.get("reset"):
             history.reset()
             if set(msg) <= {"reset"}:
@@ -113,7 +140,8 @@ class PolicyServer:
             history.extend(msg["executed_actions"])  # before the obs: the robot executed them already
         t0 = time.perf_counter()
         batch = build_batch(msg, history, self.spec.cameras, n_points=self.n_points,
-                            needs_points=self.spec.needs_points)
+                            needs_points=self.spec.needs_points, max_side=self.max_image_side,
+                            max_points=self.max_points)
         self.policy.validate(batch)
         return batch, {"prep_ms": (time.perf_counter() - t0) * 1e3}
 
@@ -134,7 +162,7 @@ class PolicyServer:
     # --- asyncio side --------------------------------------------------------------------------------
     async def _handler(self, ws: ServerConnection) -> None:
         history = self.new_history()
-        await ws.send(packb(self.metadata))
+        await ws.send(packb({**self.metadata, **self.limits()}))
         try:
             async for frame in ws:
                 await ws.send(packb(await self._reply(history, frame)))
@@ -158,24 +186,29 @@ class PolicyServer:
     async def _reply(self, history: ActionHistory, frame) -> dict:
         if isinstance(frame, str):
             return {"error": "expected a binary msgpack frame, got a text frame"}
+        loop = asyncio.get_running_loop()
         try:
-            msg = unpackb(frame)
+            msg = await loop.run_in_executor(self._decoder, unpack_request, frame)
         except ValueError as e:
             return {"error": str(e)}
         # All torch work (batch building too) runs in the worker: the event loop stays responsive, and one
         # thread doing torch ops avoids two OpenMP pools spinning against each other on small CPUs.
-        return await asyncio.get_running_loop().run_in_executor(self._executor, self.process, history, msg)
+        return await loop.run_in_executor(self._executor, self.process, history, msg)
 
-    @staticmethod
-    def _healthz(connection, request):
-        if request.path == "/healthz":
-            return connection.respond(HTTPStatus.OK, "ok\n")
-        return None
+    async def serve_forever(self, host: str, port: int, stop: asyncio.Future, ready=None, *,
+                            token: str | None = None, allow_origins: tuple[str, ...] = ()) -> None:
+        """Serve until ``stop`` resolves; ``ready(port)`` is called once the socket is bound.
 
-    async def serve_forever(self, host: str, port: int, stop: asyncio.Future, ready=None) -> None:
-        """Serve until ``stop`` resolves; ``ready(port)`` is called once the socket is bound."""
-        async with serve(self._handler, host, port, process_request=self._healthz, max_size=MAX_FRAME,
-                         compression=None) as server:
+        ``token``: handshakes must carry it (``_authorised``). ``allow_origins``: ``Origin`` header values
+        accepted besides none at all (every browser sends one; robot-side clients send none).
+        """
+        if not token and not _is_loopback(host):
+            log.warning("serving on %s without a token: anyone who can reach the port can drive the robot "
+                        "(set --token or $%s)", host, TOKEN_ENV)
+        # max_queue 2: a request/reply client needs one queued frame, and each may hold max_size bytes.
+        async with serve(self._handler, host, port, process_request=_gate(token), compression=None,
+                         origins=[None, *allow_origins], max_size=self.max_frame_bytes,
+                         max_queue=2) as server:
             bound = server.sockets[0].getsockname()[1]
             log.info("serving %s on ws://%s:%d", self.metadata["policy"], host, bound)
             if ready is not None:
@@ -183,11 +216,39 @@ class PolicyServer:
             await stop
 
 
-class ServerThread:
-    """Run a PolicyServer on a background event loop (tests, examples, benchmarks): ``with ServerThread(s) as t``."""
+def _is_loopback(host: str | None) -> bool:
+    try:
+        return ipaddress.ip_address(host or "").is_loopback
+    except ValueError:
+        return host == "localhost"
 
-    def __init__(self, server: PolicyServer, host: str = "127.0.0.1", port: int = 0):
-        self.server, self.host, self.port = server, host, None
+
+def _authorised(header: str | None, token: str) -> bool:
+    """``Authorization: Bearer <token>`` (incom's client) or ``Api-Key <token>`` (openpi's ``api_key``)."""
+    scheme, _, value = (header or "").partition(" ")
+    ok = hmac.compare_digest(value.strip().encode(), token.encode())
+    return ok and scheme.lower() in ("bearer", "api-key")
+
+
+def _gate(token: str | None):
+    """process_request: ``/healthz`` answers anyone; with a token, other handshakes without it get 401."""
+    def gate(connection, request):
+        if request.path == "/healthz":
+            return connection.respond(HTTPStatus.OK, "ok\n")
+        if token and not _authorised(request.headers.get("Authorization"), token):
+            return connection.respond(HTTPStatus.UNAUTHORIZED, "missing or wrong token\n")
+        return None
+    return gate
+
+
+class ServerThread:
+    """Run a PolicyServer on a background event loop (tests, examples, benchmarks).
+
+    ``with ServerThread(s) as t``; ``options`` go to ``serve_forever`` (token, allow_origins).
+    """
+
+    def __init__(self, server: PolicyServer, host: str = "127.0.0.1", port: int = 0, **options):
+        self.server, self.host, self.port, self._options = server, host, None, options
         self._bound = threading.Event()
         self._error: BaseException | None = None
         self._loop = asyncio.new_event_loop()
@@ -196,8 +257,9 @@ class ServerThread:
 
     def _run(self, host: str, port: int) -> None:
         try:
-            self._loop.run_until_complete(self.server.serve_forever(host, port, self._stop, self._ready))
-        except BaseException as e:
+            self._loop.run_until_complete(self.server.serve_forever(host, port, self._stop, self._ready,
+                                                                    **self._options))
+        except BaseException as e:  # noqa: BLE001 - reported by __enter__
             self._error = e
             self._bound.set()
 
@@ -205,7 +267,7 @@ class ServerThread:
         self.port = port
         self._bound.set()
 
-    def __enter__(self) -> ServerThread:
+    def __enter__(self) -> Self:
         self._thread.start()
         self._bound.wait(30)
         if self._error is not None or self.port is None:
@@ -222,10 +284,20 @@ def add_arguments(p) -> None:
     p.add_argument("--run", required=True, help="run dir (uses checkpoints/last) or a saved policy dir")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=8000)
-    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu", choices=("cuda", "cpu"))
+    p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
+                   choices=("cuda", "cpu"))
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
     p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: torch's); 1 is often fastest for small models on busy CPUs")
+                   help="torch CPU threads (default: torch's); 1 is often fastest for small models "
+                        "on busy CPUs")
+    p.add_argument("--token", default=os.environ.get(TOKEN_ENV) or None,
+                   help=f"shared secret clients must send (default ${TOKEN_ENV}, which keeps it out of `ps`)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="accept WebSocket handshakes from this browser Origin (repeatable; default: none)")
+    p.add_argument("--max-frame-mib", type=float, default=None,
+                   help="largest request frame (default: the largest valid observation x2 + 1 MiB)")
+    p.add_argument("--max-image-side", type=int, default=None,
+                   help=f"largest image side accepted (default: 4x the model's input or {MIN_IMAGE_SIDE})")
 
 
 def main(args) -> int:
@@ -233,17 +305,21 @@ def main(args) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     policy_dir = resolve_policy_dir(args.run)
-    server = PolicyServer(Policy.load(policy_dir, map_location=args.device), seed=args.seed)
-    log.info("loaded %s from %s; warm-up inference %.1f ms", server.metadata["policy"], policy_dir,
-             server.warmup())
-    asyncio.run(_serve_until_signal(server, args.host, args.port))
+    max_frame = int(args.max_frame_mib * 2**20) if args.max_frame_mib else None
+    server = PolicyServer(Policy.load(policy_dir, map_location=args.device), seed=args.seed,
+                          max_frame_bytes=max_frame, max_image_side=args.max_image_side)
+    log.info("loaded %s from %s; warm-up inference %.1f ms; frames up to %.1f MiB", server.metadata["policy"],
+             policy_dir, server.warmup(), server.max_frame_bytes / 2**20)
+    options = {"token": args.token, "allow_origins": tuple(args.allow_origin)}
+    asyncio.run(_serve_until_signal(server, args.host, args.port, options))
     log.info("server stopped")
     return 0
 
 
-async def _serve_until_signal(server: PolicyServer, host: str, port: int) -> None:
+async def _serve_until_signal(server: PolicyServer, host: str, port: int, options: dict) -> None:
     loop = asyncio.get_running_loop()
     stop = loop.create_future()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, lambda: stop.done() or stop.set_result(None))
-    await server.serve_forever(host, port, stop, ready=lambda p: print(f"ready ws://{host}:{p}", flush=True))
+    await server.serve_forever(host, port, stop, ready=lambda p: print(f"ready ws://{host}:{p}", flush=True),
+                               **options)

@@ -1,0 +1,41 @@
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from incom import threads
+
+
+def test_auto_threads_takes_the_idle_cores(monkeypatch):
+    monkeypatch.setattr(threads, "usable_cores", lambda: 4)
+    for idle, expected in [(4.0, 4), (2.6, 3), (1.4, 1), (0.2, 1), (9.0, 4), (None, 4)]:
+        monkeypatch.setattr(threads, "idle_cores", lambda idle=idle: idle)
+        assert threads.auto_threads() == expected
+
+
+def test_idle_cores_reads_proc_stat():
+    idle = threads.idle_cores(0.05)
+    assert idle is None or 0.0 <= idle <= os.cpu_count() + 1e-6
+
+
+def test_set_threads_sets_torch_and_refuses_zero():
+    before = torch.get_num_threads()
+    try:
+        assert threads.set_threads(1) == 1 and torch.get_num_threads() == 1
+        assert 1 <= threads.set_threads(None) <= threads.usable_cores()
+    finally:
+        torch.set_num_threads(before)
+    with pytest.raises(ValueError, match="--threads must be >= 1"):
+        threads.set_threads(0)
+
+
+def test_importing_incom_makes_openmp_wait_passively_unless_the_user_chose():
+    code = "import os, incom, torch; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "PASSIVE"
+    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "ACTIVE"
