@@ -24,7 +24,8 @@ from incom.client import PolicyClient
 
 
 class SimRobot:
-    """The env as a robot: ``observe()`` returns the latest obs, ``act(a)`` steps the simulation."""
+    """The env as a robot: ``act(a)`` steps the physics without rendering; ``observe()`` renders the cameras
+    of the current state, only when the broker asks for a new chunk."""
 
     def __init__(self, task: str, seed: int, n_points: int):
         from incom.envs import make
@@ -33,12 +34,14 @@ class SimRobot:
         self.done, self.success, self.steps = False, False, 0
 
     def observe(self) -> dict:
+        if self.obs is None:
+            self.obs = self.env.observe()
         return self.obs
 
     def act(self, action: np.ndarray) -> None:
         if self.done:
             return
-        self.obs, _, terminated, truncated, info = self.env.step(action)
+        self.obs, _, terminated, truncated, info = self.env.step(action, observe=False)
         self.steps += 1
         self.success |= info["success"]
         self.done = terminated or truncated or self.success

@@ -113,8 +113,9 @@ def _check_dtype(key: str, t: torch.Tensor) -> None:
 def _check_magnitude(key: str, t: torch.Tensor) -> None:
     if not torch.isfinite(t).all():
         _fail(key, "contains NaN or Inf")
-    if t.numel() and t.abs().max() > MAX_ABS:
-        _fail(key, f"has values up to {t.abs().max().item():.3g}; robot units stay within {MAX_ABS:g}")
+    peak = t.abs().max().item() if t.numel() else 0.0
+    if peak > MAX_ABS:
+        _fail(key, f"has values up to {peak:.3g}; robot units stay within {MAX_ABS:g}")
 
 
 def _check_focal(t: torch.Tensor) -> None:

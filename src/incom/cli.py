@@ -63,19 +63,39 @@ def check_device(device: str) -> None:
 
 
 def describe(e: BaseException) -> str:
-    """One line naming the problem: OSErrors as 'path: reason', unexpected types with their name and a hint."""
-    if isinstance(e, OSError) and e.filename is not None and e.strerror:
+    """One line naming the problem: OSErrors as 'path: reason', unexpected types with their name, a hint."""
+    if isinstance(e, SystemExit):  # a command's own exit message
+        text = str(e.code)
+    elif isinstance(e, OSError) and e.filename is not None and e.strerror:
         files = f"{e.filename} -> {e.filename2}" if e.filename2 is not None else str(e.filename)
         text = f"{files}: {e.strerror}"
+    elif isinstance(e, OSError) and e.strerror:  # str() would prefix "[Errno 98]"
+        text = e.strerror
     else:
         text = str(e) or type(e).__name__
-    if not isinstance(e, USER_ERRORS):
+    if not isinstance(e, (*USER_ERRORS, SystemExit)):
         text = f"{type(e).__name__}: {text} (likely a bug; --debug shows the traceback)"
     return " ".join(text.split())
 
 
 def _debug_env() -> bool:
     return os.environ.get("INCOM_DEBUG", "") not in ("", "0")
+
+
+def _parse(argv: list[str]) -> tuple[argparse.Namespace, bool]:
+    """(args, debug); usage errors and a command whose dependencies are missing exit 2, as in argparse."""
+    command = command_in(argv)
+    try:
+        parser = build_parser(command)
+    except ModuleNotFoundError as e:
+        if "--debug" in argv or _debug_env():
+            raise
+        print(f"incom {command}: error: not available in this install ({e})", file=sys.stderr)
+        raise SystemExit(2) from None
+    args, extra = parser.parse_known_args(argv)  # known: a --debug after a plot/bench subcommand is left over
+    if any(a != "--debug" for a in extra):
+        parser.error(f"unrecognized arguments: {' '.join(a for a in extra if a != '--debug')}")
+    return args, args.debug or "--debug" in extra or _debug_env()
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -85,28 +105,20 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    command = command_in(argv)
-    try:
-        parser = build_parser(command)
-    except ModuleNotFoundError as e:
-        if "--debug" in argv or _debug_env():
-            raise
-        print(f"incom {command}: error: not available in this install ({e})", file=sys.stderr)
-        return 2
-    args = parser.parse_args(argv)
-    debug = args.debug or _debug_env()
+    args, debug = _parse(sys.argv[1:] if argv is None else list(argv))
     try:
         return _run(args)
     except KeyboardInterrupt:
         if debug:
             raise
         return 130
-    except Exception as e:
-        if debug:
+    except (SystemExit, Exception) as e:
+        if debug or (isinstance(e, SystemExit) and not isinstance(e.code, str)):
             raise
         message = describe(e)
     # Printed after the handler: the freed traceback closes any open progress bar first, so this line is last.
+    # Messages may name their command already (for callers outside the CLI): it is named once.
+    message = message.removeprefix(f"incom {args.command}: ").removeprefix(f"{args.command}: ")
     print(f"incom {args.command}: error: {message}", file=sys.stderr)
     return 1
 

@@ -1,4 +1,4 @@
-"""Broken demo folders fail with a ValueError naming the file (and episode) at fault, not later or as KeyError."""
+"""Broken demo folders fail at once with a ValueError naming the file (and episode) at fault."""
 
 import json
 import re
@@ -19,9 +19,9 @@ def _poison(path, dataset: str, row: int) -> None:
         f[dataset][...] = values
 
 
-@pytest.mark.parametrize("dataset, row, field", [("traj_1/actions", 4, "actions"),
-                                                 ("traj_1/obs/agent/qpos", 2, "obs/agent/qpos"),
-                                                 ("traj_0/obs/extra/tcp_pose_wrt_base", 0, "obs/extra/tcp_pose")])
+@pytest.mark.parametrize("dataset, row, field", [
+    ("traj_1/actions", 4, "actions"), ("traj_1/obs/agent/qpos", 2, "obs/agent/qpos"),
+    ("traj_0/obs/extra/tcp_pose_wrt_base", 0, "obs/extra/tcp_pose")])
 def test_h5_nan_names_file_trajectory_field_and_step(make_h5, dataset, row, field):
     path = make_h5()
     _poison(path, dataset, row)
@@ -54,9 +54,9 @@ def _edit_info(root, **changes) -> None:
     (root / "meta/info.json").write_text(json.dumps(info))
 
 
-@pytest.mark.parametrize("changes, needle", [({"video_path": None}, "no 'video_path' template"),
-                                             ({"video_path": "videos/{camera}.mp4"}, "unknown field 'camera'"),
-                                             ({"data_path": None}, "no 'data_path' template")])
+@pytest.mark.parametrize("changes, needle", [
+    ({"video_path": None}, "no 'video_path' template"), ({"data_path": None}, "no 'data_path' template"),
+    ({"video_path": "videos/{camera}.mp4"}, "unknown field 'camera'")])
 def test_lerobot_info_templates_fail_at_construction_naming_info_json(tmp_path, changes, needle):
     root = _lerobot(tmp_path)
     _edit_info(root, **changes)

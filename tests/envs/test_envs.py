@@ -195,3 +195,23 @@ def test_blind_steps_reach_the_same_state_as_observed_ones(lite_env):
     np.testing.assert_array_equal(seen[0]["proprio"][:15], blind[0]["proprio"][:15])  # qpos
     np.testing.assert_allclose(seen[0]["proprio"], blind[0]["proprio"], atol=1e-6)
     assert seen[1]["success"] == blind[1]["success"] and seen[2] == blind[2] == 6
+
+
+@pytest.mark.sim
+def test_observe_after_blind_steps_equals_the_observed_step(lite_env):
+    """``observe()`` renders the current state: the same observation a normal step would have returned."""
+    env = lite_env("close")
+    actions = np.random.default_rng(6).uniform(-1, 1, (3, 13))
+    env.reset(seed=4)
+    for a in actions:
+        seen = env.step(a)[0]
+    env.reset(seed=4)
+    for a in actions:
+        env.step(a, observe=False)
+    late = env.observe()
+    assert set(late) == set(seen)
+    np.testing.assert_allclose(late["proprio"], seen["proprio"], atol=1e-6)
+    np.testing.assert_array_equal(late["images"], seen["images"])
+    np.testing.assert_array_equal(late["depth"], seen["depth"])
+    assert late["point_cloud"].shape == seen["point_cloud"].shape  # subsampled by the episode's generator, which
+    # advanced once per observation: the same cloud, another draw of its points

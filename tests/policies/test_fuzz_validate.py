@@ -17,7 +17,7 @@ from incom.batch import OBS_KEYS, TARGET_KEYS
 from incom.policies.base import NonFiniteActionError
 from incom.testing import builtin_policies, small_policy, spec_batch
 
-CASES = 40
+CASES = 100
 DROP = object()  # a mutation's result meaning "remove the field"
 PER_CAMERA = ("images", "depth", "intrinsics", "cam_to_base")
 PER_POINT = ("point_cloud", "point_rgb", "point_mask")
@@ -137,7 +137,7 @@ def check(policy, case: Case) -> str | None:
         out = policy.predict_action_chunk(case.batch, generator=torch.Generator().manual_seed(0))
     except ValueError as e:
         return _judge_error(case, e)
-    except Exception as e:  # any other exception breaks the contract; report it with the others
+    except Exception as e:  # noqa: BLE001  (any other exception breaks the contract: report it with the rest)
         return f"{type(e).__name__}: {e}"
     return _judge_actions(case, out, spec)
 

@@ -13,12 +13,14 @@ from websockets.sync.client import connect
 
 from incom.serve.wire import packb, unpackb
 
+OVER_CAP_MIB = 128  # what the over-cap frame's header announces; the payload follows 1 MiB at a time
+
 
 def bad_frames() -> dict[str, bytes]:
     """A 128 MiB header (payload streamed after it), an 8 MiB msgpack bomb, an obs with oversized images."""
     bomb = b"\x98" + (b"\xdc\x04\x00" + (b"\xdc\x04\x00" + b"\x80" * 1024) * 1024) * 8  # 8 Mi empty maps
     huge = dict(make_obs(), images=np.zeros((len(CAMERAS), 3, 1400, 1400), np.uint8))
-    return {"over_cap": client_frame(b"", 128 * 2**20), "bomb": client_frame(bomb),
+    return {"over_cap": client_frame(b"", OVER_CAP_MIB * 2**20), "bomb": client_frame(bomb),
             "huge_images": client_frame(packb(huge))}
 
 
@@ -26,7 +28,7 @@ def send_bad(ws, kind: str, frame: bytes):
     """The server's error reply to ``frame``, or the close code it hung up with."""
     try:
         ws.socket.sendall(frame)
-        while kind == "over_cap":  # keep streaming the claimed 128 MiB until the server hangs up
+        for _ in range(OVER_CAP_MIB if kind == "over_cap" else 0):  # until the server hangs up
             ws.socket.sendall(bytes(2**20))
     except OSError:
         pass  # the server closed the connection; its close frame says why
@@ -34,7 +36,7 @@ def send_bad(ws, kind: str, frame: bytes):
         reply = unpackb(ws.recv(10))
     except ConnectionClosed as e:
         return e.rcvd.code if e.rcvd else None
-    return str(reply.get("error", sorted(reply)))[:80]
+    return str(reply.get("error", sorted(reply)))[:200]
 
 
 def main(port: int) -> None:

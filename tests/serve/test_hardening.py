@@ -41,8 +41,8 @@ def _collect(lines, out: list) -> None:
 def test_a_bad_client_does_not_slow_a_good_one(server):
     """Over-cap frames are closed from their header (1009); under-cap junk is refused off the event loop.
 
-    The good client is timed over a whole round of bad frames. Before the fix the bomb alone took ~3 s to
-    decode on the event loop (the good client's worst round trip: 2.9 s).
+    The good client is timed over a whole round of bad frames. Before the fix this test failed: the bomb was
+    decoded on the event loop (1.7 s alone) and the good client's worst round trip was 1.3 s.
     """
     alone = _latencies_ms(server.port)
     attacker = subprocess.Popen([sys.executable, str(Path(__file__).with_name("serve_attacker.py")),
@@ -124,15 +124,16 @@ def test_token_is_required_when_set_and_healthz_stays_open(policy, monkeypatch):
         assert urllib.request.urlopen(f"http://127.0.0.1:{t.port}/healthz", timeout=5).status == 200
 
 
-def test_non_loopback_bind_without_token_warns_and_cli_reads_the_token_env(policy, caplog, monkeypatch):
-    with caplog.at_level(logging.WARNING, logger="incom.serve"), ServerThread(PolicyServer(policy), "0.0.0.0"):
-        pass
-    assert "without a token" in caplog.text
+def _warns_of_no_token(policy, caplog, **options) -> bool:
     caplog.clear()
-    with caplog.at_level(logging.WARNING, logger="incom.serve"), ServerThread(PolicyServer(policy), "0.0.0.0",
-                                                                                token="x"):
+    server = PolicyServer(policy)
+    with caplog.at_level(logging.WARNING, logger="incom.serve"), ServerThread(server, "0.0.0.0", **options):
         pass
-    assert "without a token" not in caplog.text
+    return "without a token" in caplog.text
+
+
+def test_non_loopback_bind_without_token_warns_and_cli_reads_the_token_env(policy, caplog, monkeypatch):
+    assert _warns_of_no_token(policy, caplog) and not _warns_of_no_token(policy, caplog, token="x")
     monkeypatch.setenv(TOKEN_ENV, "from-env")
     p = argparse.ArgumentParser()
     add_arguments(p)

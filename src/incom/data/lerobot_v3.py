@@ -86,7 +86,7 @@ def _read_schema(path: Path) -> pa.Schema:
 
 
 def _template(info: dict, key: str, root: Path, **fields) -> Path:
-    """``root / info[key].format(**fields)``; ValueError naming info.json when the template is absent or bad."""
+    """``root / info[key].format(**fields)``; ValueError naming info.json if the template is absent or bad."""
     try:
         return root / str(info[key]).format(**fields)
     except KeyError as e:

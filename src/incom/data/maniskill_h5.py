@@ -66,7 +66,7 @@ def find_h5_files(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def _no_h5_message(folder: Path) -> str:
-    """Why a folder holds no demos; make_dataset comes here for a LeRobot folder only if meta/info.json is absent."""
+    """Why a folder holds no demos (make_dataset sends a LeRobot folder here if meta/info.json is absent)."""
     if any(folder.glob("data/chunk-*/*.parquet")) or any(folder.glob("videos/*/chunk-*/*.mp4")):
         return (f"{folder}: no meta/info.json, though its data/ or videos/ look like a LeRobot v3 dataset "
                 "(copy its meta/ folder too)")
@@ -392,7 +392,8 @@ class ManiSkillH5Dataset(Dataset):
             parts = self._stat_parts(ep)
             for name, values in parts.items():
                 check_finite(values, name, f"{self.files[ep.file]} {ep.key}")
-            acc.update(parts.pop("actions"), np.concatenate([np.asarray(p, np.float64) for p in parts.values()], 1))
+            actions = parts.pop("actions")
+            acc.update(actions, np.concatenate([np.asarray(p, np.float64) for p in parts.values()], axis=1))
         return acc.result()
 
     def _stat_parts(self, ep: _Episode) -> dict[str, np.ndarray]:
@@ -405,7 +406,8 @@ class ManiSkillH5Dataset(Dataset):
             return parts | {f"obs/extra/{p}": obs["extra"][p][: ep.length].reshape(ep.length, -1)
                             for p, _ in self._layout["extra"]}
         except _H5_ERRORS as ex:
-            raise ValueError(f"{self.files[ep.file]} {ep.key}: cannot read, corrupt or truncated file ({ex})") from ex
+            where = f"{self.files[ep.file]} {ep.key}"
+            raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
 
     def save_stats(self, path: str | Path, stats: dict | None = None) -> dict[str, np.ndarray]:
         """Compute (unless given) and write the stats JSON; returns the stats."""

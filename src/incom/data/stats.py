@@ -13,11 +13,12 @@ from incom.normalize import STAT_KEYS
 
 
 def check_finite(values: np.ndarray, name: str, where: str, first_step: int = 0) -> None:
-    """ValueError naming ``where``, the field and its first bad step (rows are steps ``first_step``, ...): NaN in
-    demos would otherwise surface later as stats (or a loss) containing NaN, with no file named."""
+    """ValueError naming ``where``, the field and its first bad step (rows are steps ``first_step``, ...):
+    NaN in demos would otherwise surface later as stats (or a loss) containing NaN, with no file named."""
     bad = ~np.isfinite(np.asarray(values, np.float64).reshape(len(values), -1)).all(axis=1)
     if bad.any():
-        raise ValueError(f"{where}: {name} contains NaN or Inf (first at step {first_step + int(np.argmax(bad))})")
+        step = first_step + int(np.argmax(bad))
+        raise ValueError(f"{where}: {name} contains NaN or Inf (first at step {step})")
 
 
 class RunningStats:

@@ -82,6 +82,11 @@ class IncomEnv:
                 bool(_to_numpy(terminated).reshape(-1)[0]), bool(_to_numpy(truncated).reshape(-1)[0]),
                 self._info(info))
 
+    def observe(self) -> dict[str, np.ndarray]:
+        """The observation of the current state (what the last step would have returned): renders the cameras
+        on demand, for callers that step blind and look only when a policy asks (``examples/sim_robot_loop.py``)."""
+        return self.convert(self.unwrapped.get_obs())
+
     def _step_blind(self, a: np.ndarray):
         # ManiSkill's BaseEnv.step without get_obs/get_reward: the same control and simulation steps, then info.
         u = self.unwrapped

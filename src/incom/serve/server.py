@@ -36,6 +36,7 @@ from incom.history import ActionHistory
 from incom.policies.base import Policy
 from incom.serve.obs import build_batch, largest_obs_bytes
 from incom.serve.wire import TOKEN_ENV, packb, unpack_request
+from incom.threads import add_threads_argument, set_threads
 
 log = logging.getLogger("incom.serve")
 DEFAULT_IMAGE_SIZE = 128  # the warm-up obs's image size for a policy that fixes none
@@ -287,9 +288,7 @@ def add_arguments(p) -> None:
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu",
                    choices=("cuda", "cpu"))
     p.add_argument("--seed", type=int, default=0, help="seed of the policy's sampling noise")
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: torch's); 1 is often fastest for small models "
-                        "on busy CPUs")
+    add_threads_argument(p)
     p.add_argument("--token", default=os.environ.get(TOKEN_ENV) or None,
                    help=f"shared secret clients must send (default ${TOKEN_ENV}, which keeps it out of `ps`)")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
@@ -302,8 +301,7 @@ def add_arguments(p) -> None:
 
 def main(args) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    if args.threads:
-        torch.set_num_threads(args.threads)
+    log.info("torch threads: %d", set_threads(args.threads))
     policy_dir = resolve_policy_dir(args.run)
     max_frame = int(args.max_frame_mib * 2**20) if args.max_frame_mib else None
     server = PolicyServer(Policy.load(policy_dir, map_location=args.device), seed=args.seed,
