@@ -110,26 +110,27 @@ def measure(name: str, preset: str, device: str, repeats: int, warmup: int, thre
 
 
 def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
-    """Encoder ms, one decoder step ms, and the chunk if the observation were re-encoded at every flow step."""
-    norm = policy._normalized(obs)
-    enc = policy.encode(obs, norm)
+    """Encoder ms, one decoder step ms (the sampler's: DCFM's Euler plan where it applies), and the chunk if the
+    observation were re-encoded at every flow step."""
+    encode = lambda: policy.encode(obs, policy._normalized(obs), with_losses=False)  # noqa: E731
+    enc = encode()
     head = policy.head
     a = torch.randn(1, head.horizon, head.layout.dim, device=enc["cond"].device)
     t = torch.zeros(1, device=a.device)
     ctx = head.net.prepare(enc["cond"], enc["cond_mask"])  # once per chunk, as the sampler does
     kw = glob_kwargs(enc.get("glob"))
+    step = head._velocity_net(enc["cond"], enc["cond_mask"], enc.get("glob"))
 
     def reencode_chunk():
         x = a
         for i in range(head.steps):
-            e = policy.encode(obs, policy._normalized(obs))
-            x = x + head.net(x, t + i / head.steps, e["cond"], e["cond_mask"], **kw) / head.steps
+            e = encode()
+            x = x + head._velocity_net(e["cond"], e["cond_mask"], e.get("glob"))(i, x) / head.steps
         return x
 
     res = {
-        "encode_ms": median_ms(lambda: policy.encode(obs, policy._normalized(obs)), repeats, warmup, sync),
-        "decode_step_ms": median_ms(lambda: head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw), repeats,
-                                    warmup, sync),
+        "encode_ms": median_ms(encode, repeats, warmup, sync),
+        "decode_step_ms": median_ms(lambda: step(0, a), repeats, warmup, sync),
         "reencode_chunk_ms": median_ms(reencode_chunk, max(5, repeats // 3), 1, sync),
         "flow_steps": head.steps,
     }

@@ -95,7 +95,9 @@ def _parse(argv: list[str]) -> tuple[argparse.Namespace, bool]:
     args, extra = parser.parse_known_args(argv)  # known: a --debug after a plot/bench subcommand is left over
     if any(a != "--debug" for a in extra):
         parser.error(f"unrecognized arguments: {' '.join(a for a in extra if a != '--debug')}")
-    return args, args.debug or "--debug" in extra or _debug_env()
+    # popped: --debug is the CLI's, not the command's (train saves its args and compares them on --resume)
+    debug = vars(args).pop("debug") or "--debug" in extra or _debug_env()
+    return args, debug
 
 
 def _run(args: argparse.Namespace) -> int:

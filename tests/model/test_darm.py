@@ -67,6 +67,22 @@ def test_regulariser_switch():
     assert align is None
 
 
+def test_inference_without_losses_fuses_the_same_tokens(monkeypatch):
+    torch.manual_seed(0)
+    darm = DARM(32, DARMConfig(), PositionEncoder(32))
+    pts, patches = make_tokens()
+    patches = [TokenSet(torch.randn_like(p.feats), p.pos, p.mask) for p in patches]  # distinct levels, one pos
+    fused, align, attn = darm(pts, patches)
+    encoded = []
+    monkeypatch.setattr(darm.pos_encoder, "forward", lambda x, f=darm.pos_encoder.forward: encoded.append(x) or f(x))
+    monkeypatch.setattr("incom.model.darm.sinkhorn", lambda *a: pytest.fail("Sinkhorn ran at inference"))
+    fast, none, attn_fast = darm(pts, patches, with_losses=False)
+    assert align is not None and none is None
+    assert len(encoded) == 4  # 3 voxel levels + the shared patch positions once
+    for a, b in zip(fused + attn, fast + attn_fast):
+        torch.testing.assert_close(getattr(a, "feats", a), getattr(b, "feats", b))
+
+
 def test_fused_tokens_depend_on_geometry_and_semantics():
     torch.manual_seed(0)
     darm = DARM(32, DARMConfig(), PositionEncoder(32)).eval()

@@ -105,7 +105,7 @@ def test_cli_train_then_eval_smoke(tmp_path, fakes):
     assert cli_main(["eval", "--run", str(run), "--task", "fake_reach", "--episodes", "1", "--seeds", "0",
                      "--max-steps", "5"]) == 0
     result = json.loads((run / "eval" / "fake_reach.json").read_text())
-    assert result["episodes"][0]["success_step"] <= 5 and result["policy"] == "test_mlp"
+    assert result["episodes"][0]["steps"] == 5 and result["policy"] == "test_mlp"  # --max-steps: run to the end
     table = (run / "eval" / "fake_reach.md").read_text()
     assert table.count("| fake_reach | test_mlp | success once |") == table.count("| success at end |") == 1
     with pytest.raises(ValueError, match="already has checkpoints"):

@@ -65,14 +65,16 @@ class DARMLevel(nn.Module):
         h = F.linear(torch.stack([a_geo, a_sem], dim=-1), c1.weight.flatten(1), c1.bias)
         return F.linear(self.f_refine[1](h), c2.weight.flatten(1), c2.bias).squeeze(-1)
 
-    def forward(self, pts: TokenSet, pe3d: torch.Tensor, patches: TokenSet, pe2d: torch.Tensor):
+    def forward(self, pts: TokenSet, pe3d: torch.Tensor, patches: TokenSet, pe2d: torch.Tensor,
+                with_loss: bool = True):
         a_geo, a_sem = self.affinities(pts, pe3d, patches, pe2d)
         logits = self.refine(a_geo, a_sem)
         attn = masked_softmax(logits, patches.mask)
         x = self.norm1(pts.feats + self.out(attn @ self.value(patches.feats)))
         x = self.norm2(x + self.ffn(x))
         fused = TokenSet(x * pts.mask[..., None], pts.pos, pts.mask)
-        loss = self.align_loss(a_geo, a_sem, pts.mask, patches.mask) if self.cfg.geometric_regulariser else None
+        wants = with_loss and self.cfg.geometric_regulariser
+        loss = self.align_loss(a_geo, a_sem, pts.mask, patches.mask) if wants else None
         return fused, attn, loss
 
     def align_loss(self, a_geo, a_sem, row_mask, col_mask) -> torch.Tensor:
@@ -92,10 +94,13 @@ class DARM(nn.Module):
         self.pos_encoder = pos_encoder
         self.levels = nn.ModuleList(DARMLevel(dim, cfg) for _ in range(num_levels))
 
-    def forward(self, pts_levels: list[TokenSet], patch_levels: list[TokenSet]):
-        fused, attns, losses = [], [], []
+    def forward(self, pts_levels: list[TokenSet], patch_levels: list[TokenSet], with_losses: bool = True):
+        """``with_losses=False`` (inference) skips L_align's Sinkhorn prior, which only training reads."""
+        fused, attns, losses, pe = [], [], [], {}
         for level, pts, patches in zip(self.levels, pts_levels, patch_levels):
-            f, a, loss = level(pts, self.pos_encoder(pts.pos), patches, self.pos_encoder(patches.pos))
+            if id(patches.pos) not in pe:  # the levels usually share one patch-position tensor: encode it once
+                pe[id(patches.pos)] = self.pos_encoder(patches.pos)
+            f, a, loss = level(pts, self.pos_encoder(pts.pos), patches, pe[id(patches.pos)], with_losses)
             fused.append(f)
             attns.append(a)
             if loss is not None:

@@ -35,8 +35,8 @@ class QFormerFusion(nn.Module):
         self.pos_encoder = pos_encoder
         self.levels = nn.ModuleList(QFormerLevel(dim, num_queries) for _ in range(num_levels))
 
-    def forward(self, pts_levels: list[TokenSet], patch_levels: list[TokenSet]):
-        fused = []
+    def forward(self, pts_levels: list[TokenSet], patch_levels: list[TokenSet], with_losses: bool = True):
+        fused = []  # no auxiliary loss: with_losses is DARM's interface
         for level, pts, patches in zip(self.levels, pts_levels, patch_levels):
             memory = torch.cat([pts.feats + self.pos_encoder(pts.pos),
                                 patches.feats + self.pos_encoder(patches.pos)], dim=1)

@@ -169,8 +169,9 @@ class InComPolicy(Policy):
         return out
 
     # --- encoder (once per chunk) --------------------------------------------------------------------
-    def encode(self, batch: Batch, norm: dict) -> dict:
-        """Observation + history -> conditioning tokens c (B, L, D), its mask, w_t and auxiliary losses."""
+    def encode(self, batch: Batch, norm: dict, with_losses: bool = True) -> dict:
+        """Observation + history -> conditioning tokens c (B, L, D), its mask, w_t and auxiliary losses
+        (``with_losses=False``: none, for inference)."""
         patch_levels, v_global = self.vision(batch["images"])
         patch_pos = self.vision.patch_positions(batch.get("depth"), batch["intrinsics"].float(),
                                                 batch["cam_to_base"].float(), tuple(batch["images"].shape[-2:]))
@@ -180,7 +181,7 @@ class InComPolicy(Policy):
         if pts_mask is None:
             pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
         voxels = self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask)
-        fused, align, attn = self.fusion(voxels, patches)
+        fused, align, attn = self.fusion(voxels, patches, with_losses)
 
         h, logits = self.idppm(norm["action_history"], norm["history_mask"], v_global)
         w = self._level_weights(logits)
@@ -248,7 +249,7 @@ class InComPolicy(Policy):
     # --- inference -----------------------------------------------------------------------------------------
     def _predict_chunk(self, obs: Batch, generator: torch.Generator | None,
                        noise: torch.Tensor | None = None) -> torch.Tensor:
-        enc = self.encode(obs, self._normalized(obs))
+        enc = self.encode(obs, self._normalized(obs), with_losses=False)
         self.last_scale_weights = enc["w"].detach()
         actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise, glob=enc["glob"])
         return self.normalizer.unnormalize_action(actions.clamp(-1, 1))
