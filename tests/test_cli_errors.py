@@ -80,6 +80,8 @@ CASES = {
     "serve missing run": (["serve", "--run", NOPE, "--device", "cpu"], NOPE),
     "serve port in use": (["serve", "--run", "{r}/policy", "--device", "cpu", "--port", "{port}"],
                           "{port}): address already in use"),
+    "serve port out of range": (["serve", "--run", "{r}/policy", "--device", "cpu", "--port", "70000"],
+                                "serve: error: bind(): port must be 0-65535"),
     "bench latency --device cuda": (["bench", "latency", "--device", "cuda"], "--device cuda"),
     "bench unknown policy": (["bench", "train-step", "--policy", "nopol"], "unknown policy 'nopol'"),
     "bench missing --data": (["bench", "train-step", "--policy", "mlp", "--data", NOPE], NOPE),
@@ -136,6 +138,12 @@ def test_device_check_runs_before_the_command(monkeypatch, files, capsys):
 def test_debug_flag_re_raises(argv, files):
     with pytest.raises(ValueError, match="nope.json"):
         cli.main([a.format(r=files) for a in argv])
+
+
+def test_debug_stays_out_of_the_command_args():
+    """``incom train`` saves its args and ``--resume`` compares them: a --debug rerun must still match."""
+    args, debug = cli._parse(["--debug", "train", "--out", "run"])
+    assert debug and "debug" not in vars(args) and args.out == "run"
 
 
 def test_debug_env_re_raises(monkeypatch, files):

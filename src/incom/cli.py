@@ -21,8 +21,9 @@ COMMANDS = {
     "bench": ("incom.bench", "benchmarks (latency, ...)"),
     "plot": ("incom.viz", "plots: scale-weights, attention, success, learning-curve"),
 }
-# What a user can cause (bad paths, values, ports, devices); any other exception is reported as a likely bug.
-USER_ERRORS = (ValueError, OSError, RuntimeError, ImportError)
+# What a user can cause (bad paths, values, ports, devices; socket's OverflowError is a port beyond 65535);
+# any other exception is reported as a likely bug.
+USER_ERRORS = (ValueError, OSError, RuntimeError, ImportError, OverflowError)
 DEBUG_HELP = "on an error, show the Python traceback instead of one line (also INCOM_DEBUG=1)"
 
 

@@ -82,21 +82,6 @@ def test_submanifold_matches_dense(kernel_size):
     assert torch.equal(conv(x).coords, x.coords)  # submanifold: output sites are the input sites
 
 
-@pytest.mark.parametrize("kernel_size", [3, 5])
-def test_inference_gather_path_equals_the_autograd_path(kernel_size, monkeypatch):
-    torch.manual_seed(0)
-    x = random_sparse(seed=2)
-    conv = SubmanifoldConv3d(5, 7, kernel_size=kernel_size).double()
-    with torch.no_grad():
-        fast = conv(x).feats
-    calls = []
-    monkeypatch.setattr(SubmanifoldConv3d, "_infer", lambda self, x: calls.append(1))
-    slow = conv(x.with_feats(x.feats.clone().requires_grad_(True))).feats  # per-tap path, checked against dense
-    assert not calls
-    assert_close_scaled(fast, slow.detach(), 1e-10)
-    assert fast.abs().max() > 0.1
-
-
 def test_strided_matches_dense():
     torch.manual_seed(0)
     x = random_sparse(seed=1)

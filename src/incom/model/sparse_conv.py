@@ -162,28 +162,14 @@ def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.T
     if x.coords.shape[0] == 0:
         empty = x.coords.new_zeros(0)
         return empty, empty, [0] * off.shape[0]
-    nbr = _neighbours(x, off)
+    lo, hi = check_coords(x.coords)
+    nbr = _lookup_dense(x.coords, off, lo, hi, DENSE_TABLE_CELLS)
+    if nbr is None:
+        nbr = _lookup_sorted(x.coords, off)
     k_idx, out_idx = (nbr >= 0).nonzero(as_tuple=True)  # row-major: grouped by offset
     counts = torch.bincount(k_idx, minlength=off.shape[0]).tolist()
     x.kmaps[kernel_size] = (nbr[k_idx, out_idx], out_idx, counts)
     return x.kmaps[kernel_size]
-
-
-def _neighbours(x: SparseTensor, off: torch.Tensor) -> torch.Tensor:
-    """(offsets, L): index of the site at each offset from each site, -1 where empty."""
-    lo, hi = check_coords(x.coords)
-    nbr = _lookup_dense(x.coords, off, lo, hi, DENSE_TABLE_CELLS)
-    return _lookup_sorted(x.coords, off) if nbr is None else nbr
-
-
-def neighbour_table(x: SparseTensor, kernel_size: int) -> torch.Tensor:
-    """(L, k³): the site at every kernel tap (dense order, centre = the site itself), L (a zero row) where empty.
-    Cached on ``x``; the inference convolution gathers through it."""
-    key = ("table", kernel_size)
-    if key not in x.kmaps:
-        nbr = _neighbours(x, _kernel_offsets(kernel_size, x.coords.device))
-        x.kmaps[key] = torch.where(nbr >= 0, nbr, x.coords.shape[0]).t().contiguous()
-    return x.kmaps[key]
 
 
 def _init_weight(weight: torch.Tensor, bias: torch.Tensor | None, fan_in: int) -> None:
@@ -269,8 +255,6 @@ class SubmanifoldConv3d(nn.Module):
     def forward(self, x: SparseTensor) -> SparseTensor:
         if x.feats.shape[1] != self.in_ch:
             raise ValueError(f"SubmanifoldConv3d expects {self.in_ch} channels, got {x.feats.shape[1]}")
-        if not (torch.is_grad_enabled() and (x.feats.requires_grad or self.weight.requires_grad)):
-            return x.with_feats(self._infer(x))
         centre = self.kernel_size ** 3 // 2
         in_idx, out_idx, counts = kernel_map(x, self.kernel_size)
         out = _SubmanifoldConvFn.apply(x.feats.contiguous(), self.weight, in_idx, out_idx,
@@ -278,19 +262,6 @@ class SubmanifoldConv3d(nn.Module):
         if self.bias is not None:
             out = out + self.bias
         return x.with_feats(out)
-
-
-    def _infer(self, x: SparseTensor) -> torch.Tensor:
-        """Without autograd: every tap's neighbour gathered into one (L, k³·in) matrix, one product (same sums
-        as the per-tap path, fewer and larger ops)."""
-        if x.coords.shape[0] == 0:
-            return x.feats.new_zeros(0, self.out_ch)
-        feats = x.feats.to(self.weight.dtype)
-        padded = torch.cat([feats, feats.new_zeros(1, self.in_ch)])
-        table = neighbour_table(x, self.kernel_size)
-        cols = padded.index_select(0, table.flatten()).view(table.shape[0], -1)  # faster than padded[table]
-        out = cols @ self.weight.reshape(-1, self.out_ch)
-        return out if self.bias is None else out + self.bias
 
 
 class SparseConv3d(nn.Module):
