@@ -39,7 +39,7 @@ def test_set_through_the_train_cli_builds_a_policy_with_the_switches_really_off(
     sets = ["stop_gradient=False", "darm.geometric_regulariser=False", "history_tokens=False",
             "cameras=fetch_head"]
     argv = ["train", "--out", str(tmp_path), "--policy", "incom", "--preset", "tiny"]
-    args = build_parser().parse_args(argv + [arg for item in sets for arg in ("--set", item)])
+    args = build_parser("train").parse_args(argv + [arg for item in sets for arg in ("--set", item)])
     policy = train._build_policy(args, None)
     assert policy.config.stop_gradient is False and policy.head.net.stop_gradient is False
     assert [level.cfg.geometric_regulariser for level in policy.fusion.levels] == [False] * 3
