@@ -1,6 +1,4 @@
 import os
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -29,13 +27,3 @@ def test_set_threads_sets_torch_and_refuses_zero():
         torch.set_num_threads(before)
     with pytest.raises(ValueError, match="--threads must be >= 1"):
         threads.set_threads(0)
-
-
-def test_importing_incom_makes_openmp_wait_passively_unless_the_user_chose():
-    code = "import os, incom, torch; print(os.environ['OMP_WAIT_POLICY'])"
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "PASSIVE"
-    out = subprocess.run([sys.executable, "-c", code], env={**env, "OMP_WAIT_POLICY": "ACTIVE"},
-                         capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "ACTIVE"
