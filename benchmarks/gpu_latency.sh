@@ -7,5 +7,5 @@ out=benchmarks/results
 mkdir -p "$out"
 for dtype in float32 bfloat16; do
   .venv/bin/incom bench latency --preset paper --device cuda --dtype "$dtype" \
-    --policies incom dspv2 act dp wbvima --repeats 50 --json "$out/gpu_latency_$dtype.json" "$@"
+    --policies incom dspv2 act dp wbvima --repeats 50 --cuda-graph --json "$out/gpu_latency_$dtype.json" "$@"
 done

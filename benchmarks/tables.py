@@ -102,12 +102,13 @@ def _cell(r: dict | None) -> str:
     if r is None:
         return "not run"
     mse = f" · {r['heldout_mse']:.3f}" if r.get("heldout_mse") is not None else ""
-    return f"{100 * r['mean']:.0f} ± {100 * r['std']:.0f}{mse}"
+    end = f" (end {100 * r['mean_at_end']:.0f})" if r.get("mean_at_end") is not None else ""
+    return f"{100 * r['mean']:.0f} ± {100 * r['std']:.0f}{end}{mse}"
 
 
 def markdown(rows: list[dict], tasks: dict[str, list[str]], header: str) -> str:
-    legend = ("Cells: success % (mean ± std over seeds) · held-out action MSE (normalised units, lower is better). "
-              "`mean` averages the tasks of that row.")
+    legend = ("Cells: success once % (mean ± std over seeds) (success at the episode's end %) · held-out action "
+              "MSE (normalised units, lower is better). `mean` averages the tasks' success once of that row.")
     lines = [header, "", legend, ""]
     for table, title in (("1", "Table 1 analogue: methods x tasks"), ("3", "Table 3 analogue: component ablations"),
                          ("4", "Table 4 analogue: fine-grained ablations")):
@@ -198,7 +199,8 @@ def main() -> int:
         res = train_and_eval(label, policy, overrides, task, *data[task], a)
         held = res.get("heldout", {})
         return {"table": table, "method": label, "policy": policy, "overrides": overrides, "task": task,
-                "mean": res["mean"], "std": res["std"], "episodes": a.episodes, "seeds": a.seeds,
+                "mean": res["mean"], "std": res["std"], "mean_at_end": res.get("mean_at_end"),
+                "std_at_end": res.get("std_at_end"), "episodes": a.episodes, "seeds": a.seeds,
                 "heldout_mse": held.get("mse"), "heldout_mse_base": held.get("mse_base"),
                 "heldout_mse_arm": held.get("mse_arm"), "train_s": res.get("train_s"), "eval_s": res.get("eval_s")}
 

@@ -39,6 +39,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     lat.add_argument("--threads", type=int, default=2)
     lat.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
     lat.add_argument("--compile", action="store_true", help="also time torch.compile'd decoder (checked equal)")
+    lat.add_argument("--cuda-graph", action="store_true",
+                     help="CUDA only: also time InCoM's K decoder steps replayed from one captured CUDA graph")
     lat.add_argument("--json", dest="json_path", help="write the figures here")
     lat.add_argument("--md", dest="md_path", help="write the table (with command, machine and load) here")
     ts = sub.add_parser("train-step", help="ms per training step: loader, forward, backward, optimiser")
@@ -87,7 +89,7 @@ def _peak_mb(device) -> float:
 
 
 def measure(name: str, preset: str, device: str, repeats: int, warmup: int, threads: int, dtype: str,
-            compile_: bool) -> dict:
+            compile_: bool, cuda_graph: bool = False) -> dict:
     from incom.policies import make_policy
 
     torch.set_num_threads(threads)
@@ -104,12 +106,12 @@ def measure(name: str, preset: str, device: str, repeats: int, warmup: int, thre
     with torch.no_grad(), autocast:
         out["chunk_ms"] = median_ms(lambda: policy.predict_action_chunk(obs), repeats, warmup, sync)
         if hasattr(policy, "encode") and hasattr(policy.head, "net"):
-            out.update(incom_breakdown(policy, obs, repeats, warmup, sync, compile_))
+            out.update(incom_breakdown(policy, obs, repeats, warmup, sync, compile_, cuda_graph))
     out["peak_mem_mb"] = _peak_mb(device)
     return out
 
 
-def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
+def incom_breakdown(policy, obs, repeats, warmup, sync, compile_, cuda_graph=False) -> dict:
     """Encoder ms, one decoder step ms (the sampler's: DCFM's Euler plan where it applies), and the chunk if the
     observation were re-encoded at every flow step."""
     encode = lambda: policy.encode(obs, policy._normalized(obs), with_losses=False)  # noqa: E731
@@ -134,6 +136,8 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
         "reencode_chunk_ms": median_ms(reencode_chunk, max(5, repeats // 3), 1, sync),
         "flow_steps": head.steps,
     }
+    if cuda_graph:
+        res.update(cuda_graph_decode(head, step, a, repeats, warmup))
     if compile_:
         eager = head.net(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw)
         compiled = torch.compile(head.net)
@@ -142,6 +146,26 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_) -> dict:
         res["compiled_decode_step_ms"] = median_ms(lambda: compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw),
                                                    repeats, warmup, sync)
     return res
+
+
+def cuda_graph_decode(head, step, a: torch.Tensor, repeats: int, warmup: int) -> dict:
+    """The K Euler steps for one fixed conditioning, captured once as a CUDA graph and replayed: what the
+    decoder costs without per-kernel launch overhead (the encoder and the plan's set-up stay eager)."""
+    static_a = a.clone()
+    side = torch.cuda.Stream()
+    side.wait_stream(torch.cuda.current_stream())
+    with torch.cuda.stream(side):  # warm-up off the capture stream, as torch.cuda.graphs asks
+        for _ in range(3):
+            head.integrate(step, static_a)
+    torch.cuda.current_stream().wait_stream(side)
+    graph = torch.cuda.CUDAGraph()
+    with torch.cuda.graph(graph):
+        static_out = head.integrate(step, static_a)
+    graph.replay()
+    diff = float((static_out - head.integrate(step, a)).abs().max())
+    eager_ms = median_ms(lambda: head.integrate(step, a), repeats, warmup, torch.cuda.synchronize)
+    return {"graph_decode_ms": median_ms(graph.replay, repeats, warmup, torch.cuda.synchronize),
+            "eager_decode_ms": eager_ms, "graph_max_abs_diff": diff}
 
 
 def _worker(queue, kwargs):
@@ -182,16 +206,21 @@ def main(args) -> int:
 
 
 def latency_main(args) -> int:
+    if args.cuda_graph and not str(args.device).startswith("cuda"):
+        raise ValueError(f"--cuda-graph needs --device cuda, got --device {args.device}")
     rows = []
     for name in args.policies:
         rows.append(run_isolated(name=name, preset=args.preset, device=args.device, repeats=args.repeats,
                                  warmup=args.warmup, threads=args.threads, dtype=args.dtype,
-                                 compile_=args.compile))
+                                 compile_=args.compile, cuda_graph=args.cuda_graph))
         print(f"measured {name}", file=sys.stderr)
     print(table(rows))
     incom = next((r for r in rows if r.get("policy") == "incom" and "chunk_ms" in r), None)
     if incom:
         print(f"\nInCoM encode-once vs re-encode per flow step: {incom['reencode_chunk_ms'] / incom['chunk_ms']:.1f}x")
+    if incom and "graph_decode_ms" in incom:
+        print(f"InCoM decoder, {incom['flow_steps']} steps: {incom['eager_decode_ms']:.1f} ms eager, "
+              f"{incom['graph_decode_ms']:.1f} ms as one CUDA graph (max |diff| {incom['graph_max_abs_diff']:.1e})")
     result = {"command": " ".join(sys.argv), "threads": args.threads, "rows": rows}
     if incom:  # the flat keys the issue names, for the InCoM row
         result.update({k: incom[k] for k in ("encode_ms", "decode_step_ms", "chunk_ms", "reencode_chunk_ms")})

@@ -27,3 +27,5 @@ def test_markdown_cells_means_and_missing_runs():
     assert ref == "| InCoM (full, from Table 1) | 25 ± 0 · 0.300 | 25.0 | 0.300 |"
     assert lines.index(ref) < lines.index(darm)
     assert "Table 4" not in md  # no rows, no table
+    end = tables.markdown([{**rows[0], "mean_at_end": 0.25}], {"1": ["pick"]}, "")
+    assert "| InCoM | 50 ± 0 (end 25) · 0.100 | 50.0 | 0.100 |" in end  # both MS-HAB metrics when measured

@@ -87,7 +87,10 @@ class FlowHead(nn.Module):
         B = cond.shape[0]
         a = noise if noise is not None else self.temperature * torch.randn(
             B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
-        step = self._velocity_net(cond, cond_mask, glob)
+        return self.integrate(self._velocity_net(cond, cond_mask, glob), a)
+
+    def integrate(self, step, a: torch.Tensor) -> torch.Tensor:
+        """K Euler steps from ``a`` with ``step(i, a_t)`` (what ``_velocity_net`` returns)."""
         dt = 1.0 / self.steps
         for i in range(self.steps):
             out = step(i, a)
