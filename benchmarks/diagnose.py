@@ -91,8 +91,8 @@ def rollouts(args) -> None:
 
 def ood(args) -> None:
     from incom import envs
-    from incom.evaluate import obs_to_batch
     from incom.history import ActionHistory
+    from incom.observation import observation_to_batch
     policy = Policy.load(args.policy, overrides=args.overrides).eval()
     env = envs.make(args.task, n_points=1024)
     obs, _ = env.reset(seed=args.env_seed)
@@ -100,7 +100,7 @@ def ood(args) -> None:
     names = policy.layout.names
     print("step  max|z| (proprio dim, raw value)  first action of the chunk: " + " ".join(names[7:]))
     for step in range(args.steps):
-        batch = obs_to_batch(obs, history, "cpu")
+        batch = observation_to_batch(obs, history, policy.config.batch_spec())
         if not queue:
             z = policy.normalizer.normalize_proprio(batch["proprio"].float())[0]
             chunk = policy.predict_action_chunk(batch)[0].numpy()

@@ -14,8 +14,8 @@ from incom import cli
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     """Fabricated inputs: an empty folder, a text file, a tiny LeRobot dataset and a saved tiny mlp policy."""
-    from incom.data.lerobot_v3 import write_synthetic_dataset
     from incom.policies import make_policy
+    from incom.testing.lerobot import write_synthetic_dataset
     root = tmp_path_factory.mktemp("cli")
     (root / "empty").mkdir()
     (root / "notes.txt").write_text("not a demo, result or image")

@@ -31,6 +31,8 @@ from typing import NoReturn
 
 import torch
 
+from incom.geometry import camera_rig
+
 Batch = dict[str, torch.Tensor]
 
 OBS_KEYS = ("point_cloud", "point_rgb", "point_mask", "images", "depth", "intrinsics", "cam_to_base",
@@ -43,6 +45,8 @@ GEOMETRY_KEYS = ("intrinsics", "cam_to_base")
 # Robot units (metres, radians, pixels) never come near 1e6; beyond it float32 squares and norms overflow.
 MAX_ABS = 1e6
 DEFAULT_POINTS = 1024  # the cloud size pipelines fuse for a policy that fixes none
+DEFAULT_IMAGE_SIZE = 128  # the image side of example batches for a policy that fixes none
+EXAMPLE_PROPRIO = 32  # proprio size of example batches for a spec that takes any
 ROTATION_TOL = 1e-2  # calibrations written to a few decimals pass; scaled or sheared matrices do not
 
 
@@ -215,6 +219,37 @@ def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int
     if spec.needs_points:
         _check_not_empty(batch, B)
     return B
+
+
+def example_batch(spec: BatchSpec, B: int = 1, *, image_size: int | None = None, n_points: int | None = None,
+                  generator: torch.Generator | None = None, with_targets: bool = False) -> Batch:
+    """A valid random batch sized by ``spec`` (training targets too ``with_targets``): warm-up, benchmarks.
+
+    Every observation field is present, camera fields where ``spec`` names cameras, so any policy finds what
+    it reads: points uniform in a 2 x 2 x 1.5 m box ahead of the base (all valid), random images and colours,
+    0.5-2.5 m depth seen by ``geometry.camera_rig``, N(0, 1) proprio, a full history (and chunk) of actions
+    in [-1, 1]. Sizes: ``image_size`` (default the spec's, else DEFAULT_IMAGE_SIZE), ``n_points``
+    (``spec.cloud_points``), proprio ``spec.proprio_dim`` (EXAMPLE_PROPRIO where any size goes).
+    ``generator`` None: seeded 0, so the batch is reproducible.
+    """
+    g = torch.Generator().manual_seed(0) if generator is None else generator
+    V, S, A, H = len(spec.cameras), spec.proprio_dim or EXAMPLE_PROPRIO, spec.action_dim, spec.history
+    N = spec.cloud_points if n_points is None else n_points
+    img = image_size or spec.image_size or DEFAULT_IMAGE_SIZE
+    batch = {"point_cloud": torch.rand(B, N, 3, generator=g) * torch.tensor([2.0, 2.0, 1.5])
+             - torch.tensor([0, 1.0, 0]),
+             "point_rgb": torch.rand(B, N, 3, generator=g), "point_mask": torch.ones(B, N, dtype=torch.bool)}
+    if V:
+        batch["images"] = torch.randint(0, 256, (B, V, 3, img, img), generator=g, dtype=torch.uint8)
+        batch["depth"] = 0.5 + 2.0 * torch.rand(B, V, img, img, generator=g)
+        batch["intrinsics"], batch["cam_to_base"] = camera_rig(B, V, img, img)
+    batch["proprio"] = torch.randn(B, S, generator=g)
+    batch["action_history"] = torch.rand(B, H, A, generator=g) * 2 - 1
+    batch["history_mask"] = torch.ones(B, H, dtype=torch.bool)
+    if with_targets:
+        batch["actions"] = torch.rand(B, spec.horizon, A, generator=g) * 2 - 1
+        batch["action_mask"] = torch.ones(B, spec.horizon, dtype=torch.bool)
+    return batch
 
 
 def cast_floats(batch: Batch, dtype: torch.dtype) -> Batch:

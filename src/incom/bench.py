@@ -21,7 +21,7 @@ from pathlib import Path
 
 import torch
 
-from incom.batch import batch_to
+from incom.batch import batch_to, example_batch
 from incom.config import parse_overrides
 from incom.model.flow import glob_kwargs
 from incom.threads import set_threads
@@ -74,11 +74,7 @@ def median_ms(fn, repeats: int, warmup: int, sync) -> float:
 
 
 def observation(policy, device, batch_size: int = 1, with_targets: bool = False):
-    from incom.testing import random_batch
-
-    c = policy.config
-    obs = random_batch(batch_size, A=c.action_dim, S=c.proprio_dim, V=len(c.cameras), H=c.history,
-                       Tp=c.horizon, img=128, N=c.batch_spec().cloud_points, with_targets=with_targets)
+    obs = example_batch(policy.config.batch_spec(), batch_size, image_size=128, with_targets=with_targets)
     return batch_to(obs, device)
 
 

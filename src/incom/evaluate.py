@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from incom.batch import OBS_KEYS
 from incom.history import ActionHistory
+from incom.observation import observation_to_batch
 from incom.threads import add_threads_argument, set_threads
 
 SEED_STRIDE = 100_000
@@ -33,16 +33,6 @@ _W: dict = {}  # per-worker-process policy + env, set by _init_worker
 
 def env_seed(seed: int, episode: int) -> int:
     return seed * SEED_STRIDE + episode
-
-
-def obs_to_batch(obs: dict, history: ActionHistory, device: torch.device) -> dict:
-    """One env observation (numpy, no batch dim) + the executed-action history -> a batch of size 1.
-
-    Dtypes stay as the env gives them: ``Policy.predict_action_chunk`` validates and casts floats itself."""
-    actions, mask = history.arrays()
-    fields = {k: v for k, v in obs.items() if k in OBS_KEYS}
-    fields.update(action_history=actions, history_mask=mask)
-    return {key: torch.as_tensor(np.asarray(value)).unsqueeze(0).to(device) for key, value in fields.items()}
 
 
 def _round(x, nd: int = 4) -> list:
@@ -54,7 +44,7 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
                 stop_at_success: bool = False, stationary_head: bool = False) -> dict:
     """Roll one episode (``max_steps`` None: the env's length); returns its record (success once / at end, the
     first success step, executed actions, per-step scale weights of the chunk each action came from)."""
-    cfg = policy.config
+    cfg, spec = policy.config, policy.config.batch_spec()
     max_steps = max_steps or env.max_episode_steps
     s = env_seed(seed, episode)
     obs, info = env.reset(seed=s)
@@ -71,12 +61,13 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
         if video_dir is not None:
             frames.append(np.asarray(obs["images"])[head].transpose(1, 2, 0))
         if temporal_ensemble:
-            action = policy.select_action(obs_to_batch(obs, history, policy.device))[0].cpu().numpy()
+            batch = observation_to_batch(obs, history, spec, device=policy.device)
+            action = policy.select_action(batch)[0].cpu().numpy()
             w_chunk = getattr(policy, "last_scale_weights", None)
         else:
             if not queue:
-                chunk = policy.predict_action_chunk(obs_to_batch(obs, history, policy.device),
-                                                    generator=gen)[0].cpu().numpy()
+                batch = observation_to_batch(obs, history, spec, device=policy.device)
+                chunk = policy.predict_action_chunk(batch, generator=gen)[0].cpu().numpy()
                 queue, w_chunk = list(chunk[:execute]), getattr(policy, "last_scale_weights", None)
                 replans.append(step)
             action = queue.pop(0)

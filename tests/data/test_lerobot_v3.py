@@ -5,8 +5,9 @@ import pyarrow.parquet as pq
 import pytest
 import torch
 
-from incom.data.lerobot_v3 import LeRobotDataset, write_synthetic_dataset
-from incom.data.pointcloud import backproject
+from incom.data.lerobot_v3 import LeRobotDataset
+from incom.geometry import backproject
+from incom.testing.lerobot import write_synthetic_dataset
 
 H, TP = 3, 4
 
@@ -105,8 +106,8 @@ def _break(root, what):
         t = pq.read_table(path)
         acts = np.array(t.column("action").to_pylist(), dtype=np.float32)
         acts[2, 3] = np.nan
-        from incom.data.lerobot_v3 import _list_array
-        pq.write_table(t.set_column(t.column_names.index("action"), "action", _list_array(acts)), path)
+        from incom.testing.lerobot import list_array
+        pq.write_table(t.set_column(t.column_names.index("action"), "action", list_array(acts)), path)
 
 
 @pytest.mark.parametrize("what, needle", [("info", "info.json"), ("data", "missing data file"),

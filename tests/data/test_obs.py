@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs, is_privileged
-from incom.data.pointcloud import backproject
+from incom.geometry import backproject
 
 IMG = 32
 

@@ -9,7 +9,8 @@ import pytest
 
 from incom.config import PolicyConfig
 from incom.data import ManiSkillH5Dataset, make_dataset
-from incom.data.lerobot_v3 import LeRobotDataset, write_synthetic_dataset
+from incom.data.lerobot_v3 import LeRobotDataset
+from incom.testing.lerobot import write_synthetic_dataset
 
 
 def _poison(path, dataset: str, row: int) -> None:

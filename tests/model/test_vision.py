@@ -1,8 +1,8 @@
 import pytest
 import torch
 
+from incom.geometry import camera_rig
 from incom.model.vision import VisionConfig, VisionEncoder
-from incom.testing import camera_rig
 
 TINY = dict(hidden_size=48, num_layers=3, num_heads=2, image_size=56, levels=(1, 2, 3))
 

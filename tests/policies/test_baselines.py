@@ -8,11 +8,11 @@ import pytest
 import torch
 
 from incom.config import from_dict, to_dict
-from incom.model.ddpm import NoiseScheduler, squared_cosine_betas
-from incom.model.unet1d import ConditionalUnet1D
 from incom.policies import make_policy, policy_class
 from incom.policies.act import TemporalEnsembler
 from incom.policies.base import Policy
+from incom.policies.blocks.ddpm import NoiseScheduler, squared_cosine_betas
+from incom.policies.blocks.unet1d import ConditionalUnet1D
 from incom.testing import random_batch
 
 NAMES = ("dp", "act", "wbvima")

@@ -10,9 +10,9 @@ from incom import train
 from incom.cli import build_parser
 from incom.config import from_dict, parse_overrides, replace, to_dict
 from incom.model.darm import DARMConfig
-from incom.model.resnet import ResNetConfig
 from incom.model.vision import VisionConfig
 from incom.policies.base import available_policies, policy_class
+from incom.policies.blocks.resnet import ResNetConfig
 from incom.policies.dp import DPConfig
 from incom.policies.incom import InComConfig, InComPolicy, PointsConfig
 

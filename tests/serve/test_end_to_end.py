@@ -8,10 +8,11 @@ import torch
 
 from incom.cli import main as cli
 from incom.client import PolicyClient
-from incom.data.lerobot_v3 import LeRobotDataset, write_synthetic_dataset
+from incom.data.lerobot_v3 import LeRobotDataset
 from incom.policies import available_policies
 from incom.policies.base import Policy
 from incom.serve.server import PolicyServer, ServerThread, resolve_policy_dir
+from incom.testing.lerobot import write_synthetic_dataset
 
 CAMS = ("cam_high", "cam_left_wrist")
 POLICIES = ["serve_test_linear"] + (["incom"] if "incom" in available_policies() else [])

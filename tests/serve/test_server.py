@@ -10,12 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from serve_helpers import CAMERAS, IMG, N_POINTS, make_obs
+from serve_helpers import CAMERAS, IMG, make_obs
 
 from incom.client import PolicyClient, PolicyError
 from incom.history import ActionHistory
-from incom.serve.obs import build_batch
-from incom.serve.server import resolve_policy_dir
+from incom.observation import observation_to_batch
+from incom.serve.server import PolicyServer, resolve_policy_dir
+from incom.testing import builtin_policies, small_policy
 
 
 def expected(policy, obs, executed) -> np.ndarray:
@@ -23,7 +24,7 @@ def expected(policy, obs, executed) -> np.ndarray:
     h = ActionHistory(policy.config.history, policy.config.action_dim)
     if len(executed):
         h.extend(np.concatenate(executed))
-    batch = build_batch(obs, h, CAMERAS, n_points=N_POINTS, needs_points=True)
+    batch = observation_to_batch(obs, h, policy.config.batch_spec())
     with torch.inference_mode():
         return policy.predict_action_chunk(batch)[0].numpy()
 
@@ -106,7 +107,7 @@ def test_two_concurrent_clients_keep_separate_histories(server, policy):
 
 def test_reset_clears_history_and_depth_is_fused_into_points(server, policy):
     rng = np.random.default_rng(1)
-    from incom.testing import camera_rig
+    from incom.geometry import camera_rig
     K, pose = camera_rig(1, len(CAMERAS), IMG, IMG)
     obs = make_obs()
     del obs["point_cloud"]
@@ -170,3 +171,19 @@ def test_event_loop_answers_while_a_slow_inference_runs(server, policy):
             assert other.metadata["action_dim"] == 13
         assert time.perf_counter() - t0 < 1.0
         t.join(10)
+
+
+def test_observation_to_batch_stacks_camera_maps_casts_floats_and_refuses_history_fields(policy):
+    spec, h = policy.config.batch_spec(), ActionHistory(3, 13)
+    obs = dict(make_obs(), proprio=make_obs()["proprio"].astype(np.float64))
+    as_map = dict(obs, images={c: obs["images"][i] for i, c in reversed(list(enumerate(CAMERAS)))})
+    a, b = observation_to_batch(obs, h, spec), observation_to_batch(as_map, h, spec)
+    assert all(torch.equal(a[k], b[k]) for k in a) and a["proprio"].dtype == torch.float32
+    assert a["images"].shape == (1, len(CAMERAS), 3, IMG, IMG) and a["history_mask"].shape == (1, 3)
+    with pytest.raises(ValueError, match="executed-action history"):
+        observation_to_batch(dict(obs, history_mask=np.ones(3, bool)), h, spec)
+
+
+@pytest.mark.parametrize("name", builtin_policies())
+def test_every_builtin_policy_warms_up_on_its_example_batch(name):
+    assert PolicyServer(small_policy(name)).warmup(1) > 0

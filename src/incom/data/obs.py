@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from incom.data.pointcloud import fuse_views
+from incom.geometry import camera_to_base, fuse_views
 
 # MS-HAB / ManiSkill ``extra`` keys that are object or goal state (paper App. Observation Space: no target pose,
 # no grasp indicator). Matched exactly; PRIVILEGED_EXTRA_TOKENS catches the other tasks' variants by substring.
@@ -46,40 +46,6 @@ def _get(d: Mapping, key: str, where: str) -> Any:
         present = sorted(d) if isinstance(d, Mapping) else type(d).__name__
         raise ValueError(f"observation is missing {where}{key!r}; present: {present}")
     return d[key]
-
-
-def root_pose_matrix(root_pose: Any) -> np.ndarray:
-    """(4, 4) from a (4, 4) matrix or a ManiSkill (7,) pose p (xyz) + q (wxyz), optional batch dim 1."""
-    a = root_pose.detach().cpu().numpy() if isinstance(root_pose, torch.Tensor) else np.asarray(root_pose)
-    a = a.astype(np.float64).reshape(-1)
-    if a.size == 16:
-        return a.reshape(4, 4)
-    if a.size != 7:
-        raise ValueError(f"root_pose must be (4, 4) or (7,) p+wxyz, got {np.shape(root_pose)}")
-    w, x, y, z = a[3:] / np.linalg.norm(a[3:])
-    T = np.eye(4)
-    T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
-    T[:3, 3] = a[:3]
-    return T
-
-
-def base_pose_matrix(qpos: np.ndarray, root_pose: Any = None) -> np.ndarray:
-    """(4, 4) base -> world: the articulation root (identity if None) times the base joints (x, y, yaw) = qpos[:3]."""
-    x, y, yaw = (float(v) for v in qpos[:3])
-    c, s = np.cos(yaw), np.sin(yaw)
-    T = np.eye(4)
-    T[:2, :2] = [[c, -s], [s, c]]
-    T[:2, 3] = (x, y)
-    return T if root_pose is None else root_pose_matrix(root_pose) @ T
-
-
-def camera_to_base(extrinsic_cv: np.ndarray, qpos: np.ndarray, root_pose: Any = None) -> np.ndarray:
-    """(4, 4) OpenCV camera -> base from the (3, 4) world -> camera extrinsic and the base pose."""
-    world_to_cam = np.eye(4)
-    world_to_cam[:3, :] = extrinsic_cv
-    return np.linalg.inv(base_pose_matrix(qpos, root_pose)) @ np.linalg.inv(world_to_cam)
 
 
 def flatten_extra(extra: Mapping, prefix: str = "") -> list[tuple[str, np.ndarray]]:

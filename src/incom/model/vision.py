@@ -9,7 +9,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from incom.config import TypedConfig, ranged
-from incom.data.pointcloud import backproject
+from incom.geometry import backproject
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)

@@ -17,8 +17,8 @@ from torch import nn
 
 from incom.batch import Batch, BatchSpec
 from incom.config import PolicyConfig, ranged
-from incom.model.resnet import ResNetConfig, RGBDResNet, rgbd_views
 from incom.policies.base import Policy, register_policy
+from incom.policies.blocks.resnet import ResNetConfig, RGBDResNet, rgbd_views
 from incom.policies.dp import history_features, masked_mean
 
 

@@ -15,10 +15,10 @@ from torch import nn
 
 from incom.batch import Batch, BatchSpec
 from incom.config import PolicyConfig, ranged
-from incom.model.ddpm import NoiseScheduler, draw_noise
-from incom.model.resnet import ResNetConfig, RGBDEncoder, rgbd_views
-from incom.model.unet1d import ConditionalUnet1D
 from incom.policies.base import Policy, register_policy
+from incom.policies.blocks.ddpm import NoiseScheduler, draw_noise
+from incom.policies.blocks.resnet import ResNetConfig, RGBDEncoder, rgbd_views
+from incom.policies.blocks.unet1d import ConditionalUnet1D
 
 
 def masked_mean(err: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:

@@ -18,10 +18,10 @@ from torch import nn
 
 from incom.batch import Batch, BatchSpec
 from incom.config import PolicyConfig, ranged
-from incom.model.ddpm import NoiseScheduler, draw_noise
-from incom.model.pointnet import PointNet
-from incom.model.unet1d import ConditionalUnet1D
 from incom.policies.base import Policy, register_policy
+from incom.policies.blocks.ddpm import NoiseScheduler, draw_noise
+from incom.policies.blocks.pointnet import PointNet
+from incom.policies.blocks.unet1d import ConditionalUnet1D
 from incom.policies.dp import check_inference_steps, history_features, masked_mean
 
 WBVIMA_POINTS = 1024  # points per fused cloud the pipelines give WB-VIMA (its PointNet pools any count)

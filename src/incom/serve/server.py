@@ -32,14 +32,15 @@ import torch
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 
+from incom.batch import DEFAULT_IMAGE_SIZE, example_batch
 from incom.history import ActionHistory
+from incom.observation import observation_to_batch
 from incom.policies.base import Policy
-from incom.serve.obs import build_batch, largest_obs_bytes
+from incom.serve.obs import largest_obs_bytes, request_observation
 from incom.serve.wire import TOKEN_ENV, packb, unpack_request
 from incom.threads import add_threads_argument, set_threads
 
 log = logging.getLogger("incom.serve")
-DEFAULT_IMAGE_SIZE = 128  # the warm-up obs's image size for a policy that fixes none
 MIN_IMAGE_SIDE = 1280  # a 720p camera frame: clients may send their cameras' size, the policy resizes
 
 
@@ -60,7 +61,7 @@ class PolicyServer:
                  max_image_side: int | None = None):
         self.policy = policy.eval()
         self.spec = policy.config.batch_spec()
-        # Sizes of the dummy warm-up obs and of fused clouds; the metadata states the spec's own (maybe None).
+        # Sizes of the warm-up obs and the request caps; the metadata states the spec's own (maybe None).
         self.image_size = DEFAULT_IMAGE_SIZE if self.spec.image_size is None else self.spec.image_size
         self.n_points = self.spec.cloud_points
         self._lock = threading.Lock()  # one model: inference calls are serialised
@@ -140,20 +141,14 @@ class PolicyServer:
         if "executed_actions" in msg:
             history.extend(msg["executed_actions"])  # before the obs: the robot executed them already
         t0 = time.perf_counter()
-        batch = build_batch(msg, history, self.spec.cameras, n_points=self.n_points,
-                            needs_points=self.spec.needs_points, max_side=self.max_image_side,
-                            max_points=self.max_points)
+        obs = request_observation(msg, max_side=self.max_image_side, max_points=self.max_points)
+        batch = observation_to_batch(obs, history, self.spec)
         self.policy.validate(batch)
         return batch, {"prep_ms": (time.perf_counter() - t0) * 1e3}
 
     def warmup(self, n: int = 2) -> float:
         """Run the model on a dummy obs ``n`` times (allocations, kernels, compile); return the last ms."""
-        from incom.testing import random_batch
-        s = self.spec
-        b = random_batch(1, N=self.n_points, V=max(len(s.cameras), 1), img=self.image_size, A=s.action_dim,
-                         S=s.proprio_dim or 32, H=s.history, Tp=s.horizon, with_targets=False)
-        if not s.cameras:
-            b = {k: v for k, v in b.items() if k not in ("images", "depth", "intrinsics", "cam_to_base")}
+        b = example_batch(self.spec, image_size=self.image_size, n_points=self.n_points)
         self.policy.validate(b)
         ms = 0.0
         for _ in range(n):

@@ -1,7 +1,6 @@
 import torch
 
-from incom.data.pointcloud import backproject, fuse_views
-from incom.testing import camera_rig
+from incom.geometry import backproject, camera_rig, fuse_views
 
 
 def test_fused_points_are_back_projected_pixels():
