@@ -19,7 +19,8 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", nargs="+", required=True)
     p.add_argument("--samples", type=int, default=400)
-    p.add_argument("--passes", type=int, default=3, help="passes over the same random indices (cache warms in 1)")
+    p.add_argument("--passes", type=int, default=3,
+                   help="passes over the same random indices (cache warms in 1)")
     p.add_argument("--cache-mb", type=float, nargs="+", default=[0, 2048])
     a = p.parse_args()
     torch.set_num_threads(1)
@@ -32,7 +33,8 @@ def main() -> None:
             for i in idx:
                 ds[i]
             ms = (time.perf_counter() - t) / a.samples * 1e3
-            print(f"cache {mb:6.0f} MB  pass {k}: {ms:5.1f} ms/sample  ({len(ds)} samples in {len(files)} files)")
+            print(f"cache {mb:6.0f} MB  pass {k}: {ms:5.1f} ms/sample  "
+                  f"({len(ds)} samples in {len(files)} files)")
 
 
 if __name__ == "__main__":

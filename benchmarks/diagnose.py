@@ -1,19 +1,19 @@
-"""Diagnostics behind benchmarks/results/quickstart.md (session 3): is a failing policy a pipeline bug or under-fit?
+"""Diagnostics behind benchmarks/results/quickstart.md (session 3): failing policy: pipeline bug or under-fit?
 
-  replay   POLICY-free: replay a demo's actions in the live env; max |env obs - h5 reader obs| per key at some steps
-  teacher  teacher-forced along a demo: the policy's first base action (v, w) against the expert's, every 6 steps
+  replay   POLICY-free: replay a demo's actions in the live env; max |env - h5 reader obs| per key, some steps
+  teacher  teacher-forced along a demo: the policy's first base action (v, w) vs the expert's, every 6 steps
   heldout  held-out action MSE (incom.heldout) on a demo folder
-  rollouts closed-loop episodes on given env seeds (e.g. the policy's own demo seeds), success and base summary
-  ood      closed loop on one env seed: at each re-plan, the largest |normalised proprio| and the head/torso actions
-  drift    from eval JSONs (untrimmed) and demos: per episode, the largest sum of |head/torso action| over the episode
+  rollouts closed-loop episodes on given env seeds (e.g. the policy's own demo seeds), success, base summary
+  ood      closed loop on one env seed: at each re-plan the largest |normalised proprio|, head/torso actions
+  drift    from eval JSONs (untrimmed) and demos: per episode, the largest sum of |head/torso action| in it
 
-Commands used (1 thread each):
+Commands used (1 thread each; ood and drift in session 5):
   python benchmarks/diagnose.py replay --demo /work/exp/demos/close/HabLiteClose-v0_seed001000.h5
   python benchmarks/diagnose.py teacher --policy RUN/checkpoints/step_0001500/policy --demo <same h5>
   python benchmarks/diagnose.py heldout --policy <policy dir> --data /work/exp/tables/demos/close_heldout
   python benchmarks/diagnose.py rollouts --policy <policy dir> --env-seeds 1000 1001 1002 1003 1004 1005
-  python benchmarks/diagnose.py ood --policy <policy dir> --env-seed 1 --steps 24   (session 5)
-  python benchmarks/diagnose.py drift --evals /work/exp/s4/eval_*.json --demos runs/quickstart/demos   (session 5)
+  python benchmarks/diagnose.py ood --policy <policy dir> --env-seed 1 --steps 24
+  python benchmarks/diagnose.py drift --evals /work/exp/s4/eval_*.json --demos runs/quickstart/demos
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ def replay(args) -> None:
             ref = ds[t]
             for k in sorted(obs):
                 a, b = np.asarray(obs[k], np.float64), ref[k].numpy().astype(np.float64)
-                what = f"mean {a.mean():.4f} vs {b.mean():.4f}" if k in POINT_KEYS else f"max diff {np.abs(a - b).max():.5f}"
+                what = (f"mean {a.mean():.4f} vs {b.mean():.4f}" if k in POINT_KEYS
+                        else f"max diff {np.abs(a - b).max():.5f}")
                 print(f"step {t:3d} {k:12s} {what}")
         obs, *_ = env.step(actions[t])
 
@@ -105,7 +106,8 @@ def ood(args) -> None:
             z = policy.normalizer.normalize_proprio(batch["proprio"].float())[0]
             chunk = policy.predict_action_chunk(batch)[0].numpy()
             queue, i = list(chunk[:args.execute]), int(z.abs().argmax())
-            print(f"{step:4d}  {z[i].abs():8.1f} ({i:2d}, {batch['proprio'][0, i]:.4f})  {np.round(chunk[0, 7:], 3)}")
+            print(f"{step:4d}  {z[i].abs():8.1f} ({i:2d}, {batch['proprio'][0, i]:.4f})  "
+                  f"{np.round(chunk[0, 7:], 3)}")
         action = queue.pop(0)
         obs, *_ = env.step(action)
         history.extend(action)

@@ -1,4 +1,4 @@
-"""HAB-lite benchmarks: env steps/s with both cameras, expert success over N seeds, seconds per collected demo.
+"""HAB-lite benchmarks: env steps/s with both cameras, expert success over N seeds, seconds per demo.
 
     python benchmarks/env_speed.py speed   [--steps 200]          -> benchmarks/results/env_speed.md
     python benchmarks/env_speed.py rollout [--execute 4] [--camera-size 84]   -> appended to env_speed.md
@@ -53,13 +53,14 @@ def speed(args) -> str:
     env.close()
     mode = "state only" if args.state_only else "head+hand RGB-D 128x128 + fused point cloud (1024)"
     # CPU time (all threads) per step is less sensitive than wall time to other jobs sharing the cores
-    return (f"| {mode} | {n / dt:.1f} steps/s | {1000 * dt / n:.0f} ms/step wall, {1000 * cpu / n:.0f} ms/step CPU "
-            f"| create+first reset {start:.1f} s | {machine()} |")
+    return (f"| {mode} | {n / dt:.1f} steps/s | {1000 * dt / n:.0f} ms/step wall, "
+            f"{1000 * cpu / n:.0f} ms/step CPU | create+first reset {start:.1f} s | {machine()} |")
 
 
 def rollout_speed(args) -> str:
-    """Policy-steps/s of an evaluation-style rollout: an observation (both cameras + fusion) every ``--execute``
-    steps, blind physics steps in between (``IncomEnv.step(observe=False)``); the expert stands in for a policy."""
+    """Policy-steps/s of an evaluation-style rollout: an observation (both cameras + fusion) every
+    ``--execute`` steps, blind physics steps in between (``IncomEnv.step(observe=False)``); the expert stands
+    in for a policy."""
     import incom.envs as E
     from incom.envs.experts import Expert
 
@@ -76,7 +77,8 @@ def rollout_speed(args) -> str:
     env.close()
     size = args.camera_size or 128
     return (f"| rollout, observe every {args.execute} steps, head+hand RGB-D {size}x{size} + fused points | "
-            f"{n / dt:.1f} policy-steps/s | {1000 * dt / n:.0f} ms/step wall, {1000 * cpu / n:.0f} ms/step CPU "
+            f"{n / dt:.1f} policy-steps/s | {1000 * dt / n:.0f} ms/step wall, "
+            f"{1000 * cpu / n:.0f} ms/step CPU "
             f"| LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', 'default')} | {machine()} |")
 
 

@@ -1,7 +1,8 @@
 """Markdown summary of learning runs: held-out action MSE per checkpoint and success per evaluation, per run.
 
-Reads what ``benchmarks/learning.sh`` (``incom train``, ``incom eval``, ``incom plot learning-curve``) left in the run
-folders, so no figure is typed by hand:  python benchmarks/learning_summary.py runs/exp/ada4_s0 runs/exp/mlp_s0 ...
+Reads what ``benchmarks/learning.sh`` (``incom train``, ``incom eval``, ``incom plot learning-curve``) left in
+the run folders, so no figure is typed by hand:
+    python benchmarks/learning_summary.py runs/exp/ada4_s0 runs/exp/mlp_s0 ...
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def run_rows(run: Path) -> list[str]:
     mse = ", ".join(f"{p['step'] * cfg['batch_size']}: {p['mse']:.4f}" for p in curve_points(run)) or "—"
     evals = "; ".join(f"{name}: {success_cell(r)}" for name, r in evaluations(run)) or "—"
     sets = " ".join(f"`{s}`" for s in cfg.get("set", []) if not s.startswith("flow_temperature")) or "—"
-    return [f"| {run.name} | {cfg['policy']} | {sets} | {cfg['lr']:g} | {cfg['steps']} | {cfg['seed']} | {mse} | {evals} |"]
+    return [(f"| {run.name} | {cfg['policy']} | {sets} | {cfg['lr']:g} | {cfg['steps']} | {cfg['seed']} | "
+             f"{mse} | {evals} |")]
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,4 +1,4 @@
-"""Samples/s of ``ManiSkillH5Dataset`` through a DataLoader (0 and 2 workers) on a synthetic 128x128 demo file.
+"""Samples/s of ``ManiSkillH5Dataset`` via a DataLoader (0 and 2 workers) on a synthetic 128x128 demo file.
 
     .venv/bin/python benchmarks/loader_speed.py [--episodes 4 --steps 100 --batch 16 --compression gzip]
 
@@ -64,7 +64,8 @@ def main() -> None:
               f"{size_mb:.0f} MB; batch {args.batch}, 1024 points, cache {args.cache_mb} MB, "
               f"{'sequential' if args.sequential else 'shuffled'}")
         for w in args.workers:
-            print(f"workers={w}: {measure(ds, w, args.batch, args.samples, not args.sequential):.1f} samples/s")
+            rate = measure(ds, w, args.batch, args.samples, not args.sequential)
+            print(f"workers={w}: {rate:.1f} samples/s")
 
 
 if __name__ == "__main__":

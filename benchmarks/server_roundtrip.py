@@ -3,10 +3,10 @@
 Obs sizes follow the tiny preset: 2 x 3x128x128 uint8 images, 2 x 128x128 depth, 1024 points (+rgb, mask),
 proprio, cameras' K and pose; the reply is a (Tp, A) chunk. The policy is a stand-in that returns zeros, so
 the number isolates serialisation + socket + server bookkeeping (what the goal, <= 5 ms, is about). The server
-runs in a child process, as for a real robot; a bare websockets echo of the same bytes is printed as the floor,
-since on a small shared CPU scheduling delays from other jobs dominate both.
+runs in a child process, as for a real robot; a bare websockets echo of the same bytes is printed as the
+floor, since on a small shared CPU scheduling delays from other jobs dominate both.
 
-    .venv/bin/python benchmarks/server_roundtrip.py [--n 300] [--policy incom]   # --policy: also time a real one
+    .venv/bin/python benchmarks/server_roundtrip.py [--n 300] [--policy incom]   # --policy: a real one too
 """
 
 from __future__ import annotations
@@ -49,12 +49,12 @@ class ZerosPolicy(Policy):
 
 def make_obs(img: int, n_points: int, S: int) -> dict:
     b = random_batch(1, N=n_points, V=2, img=img, S=S, with_targets=False)
-    return {k: b[k][0].numpy() for k in ("images", "depth", "intrinsics", "cam_to_base", "point_cloud", "point_rgb",
-                                         "point_mask", "proprio")}
+    return {k: b[k][0].numpy() for k in ("images", "depth", "intrinsics", "cam_to_base", "point_cloud",
+                                         "point_rgb", "point_mask", "proprio")}
 
 
 def _serve_in_child(policy_dir: str, img: int, n_points: int, threads: int, conn) -> None:
-    """Child process: the server, as `incom serve` runs it (own interpreter, GIL and event loop; loads the dir)."""
+    """Child process: server as `incom serve` runs it (own interpreter, GIL, event loop; reads the dir)."""
     import asyncio
     torch.set_num_threads(threads)
     server = PolicyServer(Policy.load(policy_dir))
@@ -117,8 +117,8 @@ def measure(policy: Policy, n: int, img: int, n_points: int, threads: int) -> di
     parent, child = ctx.Pipe()
     tmp = tempfile.TemporaryDirectory(prefix="incom-bench-")
     policy.save(Path(tmp.name) / "policy")
-    proc = ctx.Process(target=_serve_in_child, args=(str(Path(tmp.name) / "policy"), img, n_points, threads, child),
-                       daemon=True)
+    proc = ctx.Process(target=_serve_in_child,
+                       args=(str(Path(tmp.name) / "policy"), img, n_points, threads, child), daemon=True)
     proc.start()
     try:
         while not parent.poll(1):
@@ -148,8 +148,9 @@ def _time_requests(policy: Policy, port: int, n: int, img: int, n_points: int, t
                 prep.append(reply["server_timing"]["prep_ms"])
     over = [r - i for r, i in zip(rtt, infer)]
     nbytes = sum(v.nbytes for v in obs.values())
-    return {"policy": policy.name, "threads": threads, "request_kb": nbytes / 1024, "rtt_ms": statistics.median(rtt),
-            "infer_ms": statistics.median(infer), "prep_ms": statistics.median(prep),
+    return {"policy": policy.name, "threads": threads, "request_kb": nbytes / 1024,
+            "rtt_ms": statistics.median(rtt), "infer_ms": statistics.median(infer),
+            "prep_ms": statistics.median(prep),
             "overhead_ms": statistics.median(over), "overhead_p90_ms": float(np.percentile(over, 90))}
 
 
@@ -161,7 +162,7 @@ def main() -> int:
     p.add_argument("--policy", default=None, help="also measure this registered policy's tiny preset")
     args = p.parse_args()
     # Both torch thread settings: on a small busy CPU, OpenMP threads spinning after each op starve the event
-    # loop and the (in-process) client, which shows up as socket overhead; `incom serve --threads 1` avoids it.
+    # loop and the (in-process) client, which shows as socket overhead; `incom serve --threads 1` avoids it.
     thread_counts = sorted({torch.get_num_threads(), 1}, reverse=True)
     cfg = PolicyConfig(proprio_dim=30)
     results = [measure(ZerosPolicy(cfg).eval(), args.n, args.img, args.points, t) for t in thread_counts]
@@ -175,7 +176,8 @@ def main() -> int:
               f"request with a thread hop (the floor on this machine now): {floor:.2f} ms")
     for r in results:
         verdict = "met" if r["overhead_ms"] <= 5.0 else "NOT met"
-        print(f"{r['policy']:>12} threads={r['threads']}: request {r['request_kb']:.0f} KiB  rtt {r['rtt_ms']:.2f} ms"
+        print(f"{r['policy']:>12} threads={r['threads']}: request {r['request_kb']:.0f} KiB  "
+              f"rtt {r['rtt_ms']:.2f} ms"
               f"  infer {r['infer_ms']:.2f} ms  prep {r['prep_ms']:.2f} ms  overhead (rtt - infer) median "
               f"{r['overhead_ms']:.2f} ms, p90 {r['overhead_p90_ms']:.2f} ms  [goal <= 5 ms: {verdict}]")
     return 0

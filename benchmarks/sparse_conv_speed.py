@@ -1,7 +1,8 @@
 """Speed of the sparse 3D point encoder on CPU: forward and forward+backward ms at several batch sizes.
 
 Two inputs: "surface" = points on a synthetic room's surfaces (floor, wall, table, boxes; what depth cameras
-give), "volume" = ``incom.testing.random_batch``'s uniform-in-a-box points (a worst case: every coarse cell full).
+give), "volume" = ``incom.testing.random_batch``'s uniform-in-a-box points (a worst case: every coarse cell
+full).
 Usage: .venv/bin/python benchmarks/sparse_conv_speed.py [--threads 2] [--batch 1 8 64] [--repeats 5]
        [--channels 32 64 128] [--out-dim 256] [--kinds surface volume]
 """
@@ -27,11 +28,13 @@ def _plane(n: int, origin, u, v, g: torch.Generator) -> torch.Tensor:
 
 
 def surface_cloud(B: int, N: int, seed: int = 0) -> torch.Tensor:
-    """(B, N, 3) points on a 3 m x 3 m x 1.5 m room's surfaces, area-weighted, 5 mm noise, random table pose."""
+    """(B, N, 3) points on a 3 m x 3 m x 1.5 m room's surfaces, area-weighted, 5 mm noise, random table
+    pose."""
     g = torch.Generator().manual_seed(seed)
     clouds = []
     for _ in range(B):
-        tx, ty = 0.8 + 1.2 * torch.rand(2, generator=g).tolist()[0], -0.8 + 1.0 * torch.rand(1, generator=g).item()
+        tx, ty = (0.8 + 1.2 * torch.rand(2, generator=g).tolist()[0],
+                  -0.8 + 1.0 * torch.rand(1, generator=g).item())
         planes = [((0, -1.5, 0), (3, 0, 0), (0, 3, 0)),  # floor
                   ((3, -1.5, 0), (0, 3, 0), (0, 0, 1.5)),  # back wall
                   ((0, 1.5, 0), (3, 0, 0), (0, 0, 1.5)),  # side wall
@@ -39,7 +42,8 @@ def surface_cloud(B: int, N: int, seed: int = 0) -> torch.Tensor:
                   ((tx, ty, 0.0), (0, 1.2, 0), (0, 0, 0.75)),  # table front
                   ((tx + 0.2, ty + 0.3, 0.95), (0.2, 0, 0), (0, 0.2, 0)),  # box top
                   ((tx + 0.2, ty + 0.3, 0.75), (0, 0.2, 0), (0, 0, 0.2))]  # box front
-        area = torch.tensor([torch.linalg.cross(torch.tensor(u, dtype=torch.float), torch.tensor(v, dtype=torch.float)).norm()
+        area = torch.tensor([torch.linalg.cross(torch.tensor(u, dtype=torch.float),
+                                                torch.tensor(v, dtype=torch.float)).norm()
                              for _, u, v in planes])
         which = torch.multinomial(area / area.sum(), N, replacement=True, generator=g)
         pts = torch.cat([_plane(int((which == i).sum()), *planes[i], g) for i in range(len(planes))])
@@ -52,7 +56,8 @@ def inputs(kind: str, B: int, N: int) -> tuple[torch.Tensor, torch.Tensor, torch
         b = random_batch(B, N=N)
         return b["point_cloud"], b["point_rgb"], b["point_mask"]
     pc = surface_cloud(B, N)
-    return pc, torch.rand(B, N, 3, generator=torch.Generator().manual_seed(1)), torch.ones(B, N, dtype=torch.bool)
+    return (pc, torch.rand(B, N, 3, generator=torch.Generator().manual_seed(1)),
+            torch.ones(B, N, dtype=torch.bool))
 
 
 def run(enc: SparsePointEncoder, pc, rgb, mask, backward: bool) -> None:
@@ -65,7 +70,7 @@ def run(enc: SparsePointEncoder, pc, rgb, mask, backward: bool) -> None:
 
 
 def time_ms(repeats: int, *run_args) -> tuple[float, float]:
-    """Median wall and process-CPU ms; on a shared, loaded machine CPU time (1 thread) is the steadier figure."""
+    """Median wall and process-CPU ms; on a shared, loaded machine CPU time (1 thread) is the steadier one."""
     run(*run_args)  # warm-up (allocator, first-call paths)
     wall, cpu = [], []
     for _ in range(repeats):
@@ -88,7 +93,8 @@ def level_stats(enc: SparsePointEncoder, pc, rgb, mask) -> str:
     stats = []
     for i, x in enumerate(inputs_of_last_block):
         in_idx = kernel_map(x, 3)[0]
-        stats.append(f"L{i}: {len(x.coords) / x.batch_size:.0f} sites/sample, {in_idx.numel() / len(x.coords):.1f} nbrs/site")
+        stats.append(f"L{i}: {len(x.coords) / x.batch_size:.0f} sites/sample, "
+                     f"{in_idx.numel() / len(x.coords):.1f} nbrs/site")
     return "; ".join(stats)
 
 

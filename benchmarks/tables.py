@@ -1,7 +1,8 @@
 """Our analogues of the paper's Tables 1, 3 and 4 on the embedded HabLite suite.
 
 Trains every method on the same demos of each task with ``incom train``, evaluates it with ``incom eval``
-(rollout success plus the action MSE on held-out demos of other seeds), and writes ``tables.md`` + ``tables.json``.
+(rollout success plus the action MSE on held-out demos of other seeds), and writes ``tables.md`` +
+``tables.json``.
 Runs go ``--jobs`` at a time with ``--threads`` torch threads each (on 2 cores, two 1-thread runs beat one
 2-thread run). Resumable: finished (method, task) pairs are skipped, a killed run resumes from its checkpoint.
 Table 1 covers ``--tasks``; Tables 3 and 4 (InCoM ablations) cover ``--ablation-tasks``. The command that made
@@ -79,7 +80,8 @@ def train_and_eval(label, policy, overrides, task, demos: Path, heldout: Path | 
         return json.loads(result.read_text())
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    cmd = INCOM + ["train", "--data", str(demos), "--policy", policy, "--preset", "tiny", "--out", str(out / "run"),
+    cmd = INCOM + ["train", "--data", str(demos), "--policy", policy, "--preset", "tiny",
+                   "--out", str(out / "run"),
                    "--steps", str(a.steps), "--batch-size", str(a.batch_size), "--lr", str(a.lr),
                    "--warmup", str(a.warmup), "--save-every", str(max(1, a.steps // 4)), "--num-workers", "0"]
     cmd += [x for o in overrides for x in ("--set", o)]
@@ -88,7 +90,8 @@ def train_and_eval(label, policy, overrides, task, demos: Path, heldout: Path | 
     run(cmd, out / "log.txt", a.threads)
     t1 = time.time()
     ev = INCOM + ["eval", "--run", str(out / "run"), "--task", task, "--episodes", str(a.episodes),
-                  "--seeds", *map(str, a.seeds), "--execute", str(a.execute), "--out", str(out / "eval.tmp.json")]
+                  "--seeds", *map(str, a.seeds), "--execute", str(a.execute),
+                  "--out", str(out / "eval.tmp.json")]
     ev += ["--heldout", str(heldout), "--heldout-samples", str(a.heldout_samples)] if heldout else []
     run(ev, out / "log.txt", a.threads)
     res = json.loads((out / "eval.tmp.json").read_text()) | {"train_s": t1 - t0, "eval_s": time.time() - t1}
@@ -107,10 +110,12 @@ def _cell(r: dict | None) -> str:
 
 
 def markdown(rows: list[dict], tasks: dict[str, list[str]], header: str) -> str:
-    legend = ("Cells: success once % (mean ± std over seeds) (success at the episode's end %) · held-out action "
-              "MSE (normalised units, lower is better). `mean` averages the tasks' success once of that row.")
+    legend = ("Cells: success once % (mean ± std over seeds) (success at the episode's end %) · "
+              "held-out action MSE (normalised units, lower is better). "
+              "`mean` averages the tasks' success once of that row.")
     lines = [header, "", legend, ""]
-    for table, title in (("1", "Table 1 analogue: methods x tasks"), ("3", "Table 3 analogue: component ablations"),
+    for table, title in (("1", "Table 1 analogue: methods x tasks"),
+                         ("3", "Table 3 analogue: component ablations"),
                          ("4", "Table 4 analogue: fine-grained ablations")):
         sel = [r for r in rows if r["table"] == table]
         if not sel:
@@ -135,7 +140,8 @@ def markdown(rows: list[dict], tasks: dict[str, list[str]], header: str) -> str:
 def render(out: Path, a) -> int:
     saved = json.loads((out / "tables.json").read_text())
     tasks = {"1": a.tasks, "3": a.ablation_tasks, "4": a.ablation_tasks}
-    header = saved["command"] + f"\n<!-- wall time: {saved['wall_min']:.0f} min, {len(saved['rows'])} runs -->"
+    header = (saved["command"]
+              + f"\n<!-- wall time: {saved['wall_min']:.0f} min, {len(saved['rows'])} runs -->")
     (out / "tables.md").write_text(markdown(saved["rows"], tasks, header))
     print((out / "tables.md").read_text())
     return 0
@@ -147,7 +153,8 @@ def main() -> int:
     p.add_argument("--ablation-tasks", nargs="+", default=["close"], help="tasks of Tables 3 and 4")
     p.add_argument("--tables", nargs="+", default=["1", "3", "4"])
     p.add_argument("--demos", type=int, default=20)
-    p.add_argument("--heldout-demos", type=int, default=5, help="extra demos (other seeds) for the held-out MSE")
+    p.add_argument("--heldout-demos", type=int, default=5,
+                   help="extra demos (other seeds) for the held-out MSE")
     p.add_argument("--heldout-samples", type=int, default=64)
     p.add_argument("--demo-dir", default=str(ROOT / "runs" / "tables" / "demos"))
     p.add_argument("--steps", type=int, default=1000)
@@ -161,21 +168,23 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1, help="torch threads per run")
     p.add_argument("--work", default=str(ROOT / "runs" / "tables"))
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
-    p.add_argument("--render", action="store_true", help="only rewrite tables.md from the existing tables.json")
+    p.add_argument("--render", action="store_true",
+                   help="only rewrite tables.md from the existing tables.json")
     a = p.parse_args()
     if a.render:
         return render(Path(a.out), a)
     t0 = time.time()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT,
                             check=False).stdout
-    header = (f"<!-- command: python benchmarks/tables.py {shlex.join(sys.argv[1:])} | commit {commit.strip()} | "
+    header = (f"<!-- command: python benchmarks/tables.py {shlex.join(sys.argv[1:])} | "
+              f"commit {commit.strip()} | "
               f"machine: {platform.node()} {platform.machine()}, {len(os.sched_getaffinity(0))} cores, CPU, "
               f"{a.jobs} runs in parallel x {a.threads} thread(s) | {a.demos} demos/task (+{a.heldout_demos} "
-              f"held out), tiny preset, {a.steps} steps (batch {a.batch_size}, lr {a.lr}), {a.episodes} episodes "
-              f"x seeds {a.seeds}, re-plan every {a.execute} -->")
+              f"held out), tiny preset, {a.steps} steps (batch {a.batch_size}, lr {a.lr}), "
+              f"{a.episodes} episodes x seeds {a.seeds}, re-plan every {a.execute} -->")
     tasks = {"1": a.tasks, "3": a.ablation_tasks, "4": a.ablation_tasks}
-    jobs = [(table, label, pol, ov, task) for (table, label), (pol, ov) in METHODS.items() if table in a.tables
-            for task in tasks[table]]
+    jobs = [(table, label, pol, ov, task) for (table, label), (pol, ov) in METHODS.items()
+            if table in a.tables for task in tasks[table]]
     data = {}
     for task in dict.fromkeys(j[4] for j in jobs):
         demos = collect(task, a.demos, Path(a.demo_dir) / task, 1000, a)
@@ -202,7 +211,8 @@ def main() -> int:
                 "mean": res["mean"], "std": res["std"], "mean_at_end": res.get("mean_at_end"),
                 "std_at_end": res.get("std_at_end"), "episodes": a.episodes, "seeds": a.seeds,
                 "heldout_mse": held.get("mse"), "heldout_mse_base": held.get("mse_base"),
-                "heldout_mse_arm": held.get("mse_arm"), "train_s": res.get("train_s"), "eval_s": res.get("eval_s")}
+                "heldout_mse_arm": held.get("mse_arm"), "train_s": res.get("train_s"),
+                "eval_s": res.get("eval_s")}
 
     with ThreadPoolExecutor(a.jobs) as pool:
         for fut in tqdm(as_completed([pool.submit(one, j) for j in jobs]), total=len(jobs), desc="tables",

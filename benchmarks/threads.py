@@ -1,12 +1,12 @@
-"""Training-step time alone vs. beside one busy neighbour (a single-core Python spin loop), per thread setting.
+"""Training-step time alone vs. beside one busy neighbour (a one-core Python spin loop), per thread setting.
 
     python benchmarks/threads.py [--repeats 8]     -> appended to benchmarks/results/threads.md
 
 Each row is one ``incom bench train-step`` subprocess (tiny InCoM, synthetic batch 16), so the OpenMP settings
 in its environment apply from the start. "auto" is the commands' default (``incom.threads``: the idle cores at
-start-up, libgomp's own wait policy); "spinning"/"passive" rows force ``OMP_WAIT_POLICY``; ``--before SRC`` adds rows run
-with another checkout's ``src`` (e.g. a ``git worktree`` of the previous commit): its default, 2 threads and
-libgomp's own wait policy.
+start-up, libgomp's own wait policy); "spinning"/"passive" rows force ``OMP_WAIT_POLICY``; ``--before SRC``
+adds rows run with another checkout's ``src`` (e.g. a ``git worktree`` of the previous commit): its default,
+2 threads and libgomp's own wait policy.
 """
 
 from __future__ import annotations
@@ -62,7 +62,8 @@ def main() -> int:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
                             check=False).stdout.strip()
     lines = [(f"\n<!-- {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, commit {commit}, "
-              f"{os.cpu_count()} cores, load before {os.getloadavg()[0]:.1f}: python {' '.join(sys.argv)} -->"),
+              f"{os.cpu_count()} cores, load before {os.getloadavg()[0]:.1f}: "
+              f"python {' '.join(sys.argv)} -->"),
              "| setting | neighbour | torch threads | ms/step (median) |", "|---|---|---|---|"]
     for label, busy, threads, policy, before in ROWS:
         if before and not args.before:

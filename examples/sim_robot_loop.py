@@ -1,7 +1,9 @@
-"""A simulated robot driven through the policy server: HAB-lite ManiSkill task <-> broker <-> client <-> server.
+"""A simulated robot driven through the policy server: HAB-lite task <-> broker <-> client <-> server.
 
-    # terminal 1                                      # terminal 2
-    incom serve --run runs/tiny --port 8000           python examples/sim_robot_loop.py --port 8000 --task pick
+    # terminal 1
+    incom serve --run runs/tiny --port 8000
+    # terminal 2
+    python examples/sim_robot_loop.py --port 8000 --task pick
 
 Without ``--port`` the script starts its own server in-process from ``--run`` (or, with neither, an untrained
 incom tiny policy, which checks the plumbing only). The robot side only ever sees

@@ -38,9 +38,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     lat.add_argument("--warmup", type=int, default=3)
     lat.add_argument("--threads", type=int, default=2)
     lat.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-    lat.add_argument("--compile", action="store_true", help="also time torch.compile'd decoder (checked equal)")
+    lat.add_argument("--compile", action="store_true",
+                     help="also time torch.compile'd decoder (checked equal)")
     lat.add_argument("--cuda-graph", action="store_true",
-                     help="CUDA only: also time InCoM's K decoder steps replayed from one captured CUDA graph")
+                     help="CUDA only: also time InCoM's K decoder steps replayed from one captured "
+                          "CUDA graph")
     lat.add_argument("--json", dest="json_path", help="write the figures here")
     lat.add_argument("--md", dest="md_path", help="write the table (with command, machine and load) here")
     ts = sub.add_parser("train-step", help="ms per training step: loader, forward, backward, optimiser")
@@ -52,11 +54,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ts.add_argument("--data", help="demo folder: time its batches through a DataLoader (default: synthetic)")
     ts.add_argument("--num-workers", type=int, default=0, help="DataLoader workers with --data")
     ts.add_argument("--after-epoch", action="store_true",
-                    help="with --data: draw one epoch of batches before timing (the steady state of a run, whose "
-                         "sample cache is warm after its first epoch)")
+                    help="with --data: draw one epoch of batches before timing (the steady state of a run, "
+                         "whose sample cache is warm after its first epoch)")
     ts.add_argument("--repeats", type=int, default=10)
     ts.add_argument("--warmup", type=int, default=2)
-    ts.add_argument("--threads", type=int, default=None, help="default: the cores idle at start-up (incom.threads)")
+    ts.add_argument("--threads", type=int, default=None,
+                    help="default: the cores idle at start-up (incom.threads)")
     ts.add_argument("--json", dest="json_path", help="write the figures (with command, machine, load) here")
 
 
@@ -108,9 +111,9 @@ def measure(name: str, preset: str, device: str, repeats: int, warmup: int, thre
 
 
 def incom_breakdown(policy, obs, repeats, warmup, sync, compile_, cuda_graph=False) -> dict:
-    """Encoder ms, one decoder step ms (the sampler's: DCFM's Euler plan where it applies), and the chunk if the
-    observation were re-encoded at every flow step."""
-    encode = lambda: policy.encode(obs, policy._normalized(obs), with_losses=False)  # noqa: E731
+    """Encoder ms, one decoder step ms (the sampler's: DCFM's Euler plan where it applies), and the chunk if
+    the observation were re-encoded at every flow step."""
+    encode = lambda: policy.encode(obs, policy._normalized(obs), with_losses=False)
     enc = encode()
     head = policy.head
     a = torch.randn(1, head.horizon, head.layout.dim, device=enc["cond"].device)
@@ -139,8 +142,8 @@ def incom_breakdown(policy, obs, repeats, warmup, sync, compile_, cuda_graph=Fal
         compiled = torch.compile(head.net)
         got = compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw)
         res["compile_max_abs_diff"] = float((got - eager).abs().max())
-        res["compiled_decode_step_ms"] = median_ms(lambda: compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw),
-                                                   repeats, warmup, sync)
+        res["compiled_decode_step_ms"] = median_ms(
+            lambda: compiled(a, t, enc["cond"], enc["cond_mask"], ctx=ctx, **kw), repeats, warmup, sync)
     return res
 
 
@@ -167,7 +170,7 @@ def cuda_graph_decode(head, step, a: torch.Tensor, repeats: int, warmup: int) ->
 def _worker(queue, kwargs):
     try:
         queue.put(measure(**kwargs))
-    except Exception as e:  # report, don't hang the parent
+    except Exception as e:  # noqa: BLE001 -- any failure becomes this row's error; don't hang the parent
         queue.put({"policy": kwargs["name"], "error": f"{type(e).__name__}: {e}"})
 
 
@@ -213,10 +216,12 @@ def latency_main(args) -> int:
     print(table(rows))
     incom = next((r for r in rows if r.get("policy") == "incom" and "chunk_ms" in r), None)
     if incom:
-        print(f"\nInCoM encode-once vs re-encode per flow step: {incom['reencode_chunk_ms'] / incom['chunk_ms']:.1f}x")
+        print("\nInCoM encode-once vs re-encode per flow step: "
+              f"{incom['reencode_chunk_ms'] / incom['chunk_ms']:.1f}x")
     if incom and "graph_decode_ms" in incom:
         print(f"InCoM decoder, {incom['flow_steps']} steps: {incom['eager_decode_ms']:.1f} ms eager, "
-              f"{incom['graph_decode_ms']:.1f} ms as one CUDA graph (max |diff| {incom['graph_max_abs_diff']:.1e})")
+              f"{incom['graph_decode_ms']:.1f} ms as one CUDA graph "
+              f"(max |diff| {incom['graph_max_abs_diff']:.1e})")
     result = {"command": " ".join(sys.argv), "threads": args.threads, "rows": rows}
     if incom:  # the flat keys the issue names, for the InCoM row
         result.update({k: incom[k] for k in ("encode_ms", "decode_step_ms", "chunk_ms", "reencode_chunk_ms")})

@@ -2,10 +2,10 @@
 
 Rule: with ``r`` actions of the current chunk left, a request for the next chunk is sent as soon as
 ``r <= ceil(latency * control_hz) + margin``, where ``latency`` is a running estimate (EMA of measured round
-trips as seen at control ticks, seeded by ``latency_s``). The new chunk was computed from the observation at request time, so when it
-arrives the ``k`` actions executed since then are skipped (chunk[k:] starts now). If the current chunk runs out
-before the reply, the broker blocks (a counted stall). Requests carry the actions executed since the previous
-request, for the server's history.
+trips as seen at control ticks, seeded by ``latency_s``). The new chunk was computed from the observation at
+request time, so when it arrives the ``k`` actions executed since then are skipped (chunk[k:] starts now). If
+the current chunk runs out before the reply, the broker blocks (a counted stall). Requests carry the actions
+executed since the previous request, for the server's history.
 """
 
 from __future__ import annotations
@@ -65,10 +65,11 @@ class ActionChunkBroker:
         self._pending = self._submit(self.request, obs, executed)
 
     def _receive(self) -> None:
-        """Swap in the pending chunk (blocking if needed), skipping what was executed since it was requested."""
+        """Swap in the pending chunk (blocking if needed), skipping what was executed since the request."""
         chunk = np.asarray(self._pending.result(), dtype=np.float32)
         if chunk.ndim != 2 or chunk.shape[1] != self.action_dim or len(chunk) == 0:
-            raise ValueError(f"policy returned a chunk of shape {chunk.shape}, expected (Tp, {self.action_dim})")
+            raise ValueError(f"policy returned a chunk of shape {chunk.shape}, "
+                             f"expected (Tp, {self.action_dim})")
         rtt = self.clock() - self._sent_at
         self.latency_s = (1 - self.ema) * self.latency_s + self.ema * rtt
         self._pending = None
@@ -94,8 +95,8 @@ class ActionChunkBroker:
 
     def run(self, get_obs: Callable[[], dict], send_action: Callable[[np.ndarray], None], n_steps: int,
             sleep: Callable[[float], None] = time.sleep, stop: Callable[[], bool] = lambda: False) -> int:
-        """Drive the robot for up to ``n_steps`` ticks at ``control_hz`` (absolute deadlines, so jitter does not
-        add up), ending early once ``stop()`` is true; returns the ticks run."""
+        """Drive the robot for up to ``n_steps`` ticks at ``control_hz`` (absolute deadlines, so jitter does
+        not add up), ending early once ``stop()`` is true; returns the ticks run."""
         period, t_next = 1.0 / self.control_hz, self.clock()
         for step in range(n_steps):
             if stop():

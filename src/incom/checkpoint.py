@@ -6,7 +6,7 @@ as JSON in its metadata, so loading runs no pickle code) and ``manifest.json`` (
 written last). ``RUN/checkpoints/last`` is a text file naming the newest complete checkpoint; it is rewritten
 (write, then rename) only after that dir exists. Readers take the newest checkpoint that verifies and log each
 one they skip; an explicitly named checkpoint that fails is an error. Dirs are renamed out of the ``step_*``
-names before deletion, and each save (and ``incom train`` at start) removes what killed writes and prunes left.
+names before deletion, and each save (and ``incom train`` at start) clears what killed writes and prunes left.
 """
 
 from __future__ import annotations
@@ -70,7 +70,7 @@ def _stash(tensors: dict, tensor: torch.Tensor) -> str:
 
 def _encode(obj, tensors: dict):
     """A JSON tree for ``obj``: tensors and arrays move to ``tensors`` and leave a tag, as do tuples and dicts
-    with non-string keys (optimiser state), so decoding gives back the very types ``load_state_dict`` wants."""
+    with non-string keys (optimiser state), so decoding gives back the types ``load_state_dict`` wants."""
     if isinstance(obj, torch.Tensor):
         return {"__tensor__": _stash(tensors, obj)}
     if isinstance(obj, np.ndarray):
@@ -121,11 +121,12 @@ def _load_legacy_state(path: Path) -> dict:
             return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch.load raises several types for truncated files and refused globals
         reason = str(e).split("WeightsUnpickler error: ")[-1].splitlines()[0]
-        raise ValueError(f"cannot read trainer state {path} with torch.load(weights_only=True): {reason}") from e
+        raise ValueError(f"cannot read trainer state {path} with torch.load(weights_only=True): "
+                         f"{reason}") from e
 
 
 def load_trainer_state(checkpoint_dir: str | os.PathLike) -> dict:
-    """The state ``save_trainer_state`` wrote; a pre-safetensors ``trainer_state.pt`` is read without pickle code."""
+    """The state ``save_trainer_state`` wrote; an older ``trainer_state.pt`` is read without pickle code."""
     path = _state_file(Path(checkpoint_dir))
     if path.name == LEGACY_STATE_FILE:
         return _load_legacy_state(path)
@@ -216,7 +217,7 @@ def _write_text_atomic(path: Path, text: str) -> None:
 
 
 def _trash(path: Path) -> Path:
-    """Rename ``path`` out of the ``step_*`` names, so a kill while deleting it leaves a dot dir, not a torn step."""
+    """Move ``path`` out of the ``step_*`` names: a kill while deleting leaves a dot dir, not a torn step."""
     trash = path.with_name(f".{path.name}.del-{uuid.uuid4().hex[:8]}")
     os.replace(path, trash)
     return trash
@@ -229,8 +230,9 @@ def _remove(path: Path) -> None:
         path.unlink(missing_ok=True)
 
 
-def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, trainer_state: dict, keep: int = 3) -> Path:
-    """Write ``step_{step}`` atomically (temp dir, then rename), point ``last`` at it, keep the newest ``keep``."""
+def save_checkpoint(run_dir: str | os.PathLike, step: int, policy, trainer_state: dict,
+                    keep: int = 3) -> Path:
+    """Write ``step_{step}`` atomically (temp dir + rename), point ``last`` at it, keep ``keep`` newest."""
     if keep < 1:
         raise ValueError(f"keep must be >= 1, got {keep}")
     root = Path(run_dir) / CKPT_DIR
@@ -292,8 +294,8 @@ def clean_checkpoints(run_dir: str | os.PathLike, keep: int, protect: Path | Non
 
 # --- choosing a checkpoint -------------------------------------------------------------------------------
 def _candidates(run_dir: str | os.PathLike) -> list[Path]:
-    """The complete checkpoint ``last`` names first (a kill between a rename and ``last`` leaves it one behind,
-    a correct resume point), then the other complete ones, newest first."""
+    """The complete checkpoint ``last`` names first (a kill between a rename and ``last`` leaves it one
+    behind, a correct resume point), then the other complete ones, newest first."""
     found = list_checkpoints(run_dir)[::-1]
     named = _last_named(Path(run_dir) / CKPT_DIR)
     return ([named] if named in found else []) + [p for p in found if p != named]
@@ -310,7 +312,7 @@ def _first_good(run_dir: str | os.PathLike, check) -> tuple[Path, object] | None
 
 
 def latest_checkpoint(run_dir: str | os.PathLike) -> Path | None:
-    """The checkpoint ``last`` names, else the newest complete one, skipping (logged) any that fails verification."""
+    """The checkpoint ``last`` names, else the newest complete one, skipping (logged) any failing checks."""
     found = _first_good(run_dir, verify_checkpoint)
     return found[0] if found else None
 
@@ -320,8 +322,8 @@ def resume_point(run_dir: str | os.PathLike) -> tuple[Path, dict] | None:
     there is no complete checkpoint, a ValueError when there are some but none of them is intact."""
     found = _first_good(run_dir, _verified_state)
     if found is None and list_checkpoints(run_dir):
-        raise ValueError(f"no intact checkpoint in {Path(run_dir) / CKPT_DIR} (each one's fault is logged above); "
-                         f"move the broken ones away or choose a new --out")
+        raise ValueError(f"no intact checkpoint in {Path(run_dir) / CKPT_DIR} (each one's fault is logged "
+                         f"above); move the broken ones away or choose a new --out")
     return found
 
 
@@ -330,8 +332,9 @@ def _policy_in_checkpoint(path: Path) -> bool:
 
 
 def latest_policy_dir(run_or_policy_dir: str | os.PathLike) -> Path:
-    """A loadable ``Policy.save`` dir from a policy dir, a checkpoint dir or a run dir (its newest checkpoint whose
-    ``policy/`` verifies); a named checkpoint or policy in one that fails is a ValueError, with no fallback."""
+    """A loadable ``Policy.save`` dir from a policy dir, a checkpoint dir or a run dir (its newest checkpoint
+    whose ``policy/`` verifies); a named checkpoint or policy in one that fails is a ValueError, with no
+    fallback."""
     path = Path(run_or_policy_dir)
     if (path / CONFIG_FILE).is_file() or (path / WEIGHTS_FILE).is_file():
         if _policy_in_checkpoint(path):
@@ -344,10 +347,11 @@ def latest_policy_dir(run_or_policy_dir: str | os.PathLike) -> Path:
     if found is not None:
         return found[0] / POLICY_DIR
     if list_checkpoints(path):
-        raise ValueError(f"no checkpoint in {path / CKPT_DIR} has an intact policy (each one's fault is logged)")
+        raise ValueError(f"no checkpoint in {path / CKPT_DIR} has an intact policy "
+                         "(each one's fault is logged)")
     raise ValueError(f"{path} is neither a saved policy, a checkpoint nor a run dir with checkpoints")
 
 
-__all__ = ["checkpoint_name", "clean_checkpoints", "latest_checkpoint", "latest_policy_dir", "list_checkpoints",
-           "load_trainer_state", "resume_point", "rng_state", "save_checkpoint", "save_trainer_state",
-           "set_rng_state", "verify_checkpoint"]
+__all__ = ["checkpoint_name", "clean_checkpoints", "latest_checkpoint", "latest_policy_dir",
+           "list_checkpoints", "load_trainer_state", "resume_point", "rng_state", "save_checkpoint",
+           "save_trainer_state", "set_rng_state", "verify_checkpoint"]

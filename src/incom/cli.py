@@ -13,7 +13,8 @@ import sys
 
 # command -> (module, one-line help); a module defines add_arguments(parser) and main(args) -> int | None.
 COMMANDS = {
-    "quickstart": ("incom.quickstart", "collect demos, train the tiny preset, evaluate, plot (embedded default)"),
+    "quickstart": ("incom.quickstart",
+                   "collect demos, train the tiny preset, evaluate, plot (embedded default)"),
     "collect": ("incom.envs.collect", "collect scripted-expert demos on the embedded Fetch suite"),
     "train": ("incom.train", "train a policy on demo folders"),
     "eval": ("incom.evaluate", "evaluate a trained policy with the paper's protocol"),

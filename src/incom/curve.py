@@ -65,7 +65,7 @@ def _write_cache(path: Path, cache: dict) -> None:
 
 
 def _measure(part: str, policy, policy_dir: Path, settings: dict, dataset, workers: int) -> dict:
-    """One part's figures for a checkpoint's policy (modules looked up at call time, so tests can fake them)."""
+    """One part's figures for a checkpoint's policy (modules looked up at call time: tests fake them)."""
     from incom import evaluate, heldout
     if part == "heldout":
         res = heldout.heldout_error(policy, dataset, samples=settings["samples"])
@@ -77,7 +77,7 @@ def _measure(part: str, policy, policy_dir: Path, settings: dict, dataset, worke
 
 
 def run_figures(run: Path, wanted: dict[str, dict], *, device: str, workers: int, bar) -> dict:
-    """``{run, batch_size, checkpoints: [{step, samples_seen, mse, ..., success}]}``, cached per checkpoint."""
+    """``{run, batch_size, checkpoints: [{step, samples_seen, mse, ..., success}]}``, cached by checkpoint."""
     import incom.data
     from incom.checkpoint import POLICY_DIR
     from incom.policies.base import Policy

@@ -4,11 +4,12 @@ the Tp-step chunk (``--execute`` actions run before re-planning; default: the wh
 
 Both of MS-HAB's subtask metrics: "success once" (``info["success"]`` true at any step; ``success``, ``mean``
 and ``seeds`` hold it) and "success at end" (true at the last step; ``*_at_end``). Episodes run to the env's
-length, as MS-HAB's evaluation ignores terminations; ``stop_at_success`` ends them at the first success (faster,
-success at end then not measured: None). ``stationary_head`` zeroes the head's actions (MS-HAB's
-``FetchActionWrapper(stationary_head=True)``, which its evaluation configs use): the head stays at its rest pose. Episode ``i`` of seed ``s`` resets
-the env with seed ``s * 100000 + i``; the policy's sampling generator uses the same seed. Control ticks between
-re-plans step the physics without rendering the cameras (nothing reads those observations).
+length, as MS-HAB's evaluation ignores terminations; ``stop_at_success`` ends them at the first success
+(faster, success at end then not measured: None). ``stationary_head`` zeroes the head's actions (MS-HAB's
+``FetchActionWrapper(stationary_head=True)``, which its evaluation configs use): the head stays at its rest
+pose. Episode ``i`` of seed ``s`` resets the env with seed ``s * 100000 + i``; the policy's sampling generator
+uses the same seed. Control ticks between re-plans step the physics without rendering the cameras (nothing
+reads those observations).
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
             action = queue.pop(0)
         if stationary_head:
             action = hold_head(action, policy.layout)
-        # Between re-plans no one reads the observation, so the cameras are not rendered (physics still steps).
+        # Between re-plans no one reads the observation: the cameras are not rendered (physics still steps).
         observe = temporal_ensemble or video_dir is not None or not queue
         obs, _, terminated, truncated, info = step_env(env, action, observe)
         history.extend(action)
@@ -95,7 +96,7 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
 
 
 def hold_head(action: np.ndarray, layout) -> np.ndarray:
-    """The action with its head dims zeroed (delta control: the head holds its pose); layouts without a head pass."""
+    """The action, head dims zeroed (delta control: the head holds its pose); headless layouts pass."""
     dims = [i for i, n in enumerate(layout.names) if n.startswith("head_")]
     if not dims:
         return action
@@ -105,7 +106,7 @@ def hold_head(action: np.ndarray, layout) -> np.ndarray:
 
 
 def step_env(env, action, observe: bool):
-    """``env.step``; blind (no observation) only where the env offers it (``IncomEnv``; fakes and others observe)."""
+    """``env.step``; blind (no observation) only where the env offers it (``IncomEnv``; others observe)."""
     if observe or not getattr(env, "blind_steps", False):
         return env.step(action)
     return env.step(action, observe=False)
@@ -207,8 +208,8 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
     return {"task": task, "policy": policy.name, "episodes_per_seed": episodes, **once,
             **{f"{k}_at_end": v for k, v in at_end.items()}, "execute": execute,
             "max_steps": opts["max_steps"], "temporal_ensemble": temporal_ensemble, "workers": workers,
-            "stop_at_success": stop_at_success, "stationary_head": stationary_head, "overrides": overrides or {},
-            "episodes": records, "wall_s": time.perf_counter() - t0}
+            "stop_at_success": stop_at_success, "stationary_head": stationary_head,
+            "overrides": overrides or {}, "episodes": records, "wall_s": time.perf_counter() - t0}
 
 
 def _rates(records: list[dict], seeds, key: str) -> dict:
@@ -222,7 +223,8 @@ def _rates(records: list[dict], seeds, key: str) -> dict:
 
 def markdown_table(result: dict) -> str:
     seeds = list(result["seeds"])
-    head = "| task | policy | metric | " + " | ".join(f"seed {s}" for s in seeds) + " | mean ± std | episodes/seed |"
+    head = ("| task | policy | metric | " + " | ".join(f"seed {s}" for s in seeds)
+            + " | mean ± std | episodes/seed |")
     sep = "|" + "---|" * (len(seeds) + 5)
     rows = [head, sep]
     for metric, suffix in (("success once", ""), ("success at end", "_at_end")):
@@ -242,13 +244,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     p.add_argument("--out", help="result JSON (default RUN/eval/TASK.json); the .md table goes next to it")
     p.add_argument("--video", help="write head-camera mp4s here")
-    p.add_argument("--execute", type=int, default=None, help="actions run per chunk before re-planning (default Tp)")
+    p.add_argument("--execute", type=int, default=None,
+                   help="actions run per chunk before re-planning (default Tp)")
     p.add_argument("--max-steps", type=int, default=None, help="override the env's episode length")
     p.add_argument("--temporal-ensemble", action="store_true", help="use the policy's select_action (ACT)")
     p.add_argument("--stop-at-success", action="store_true",
                    help="end an episode at its first success (faster; success at end is then not measured)")
     p.add_argument("--stationary-head", action="store_true",
-                   help="ignore the policy's head actions, holding the head at its rest pose (MS-HAB's protocol)")
+                   help="ignore the policy's head actions, holding the head at its rest pose "
+                        "(MS-HAB's protocol)")
     p.add_argument("--n-points", type=int, default=None, help="default: the policy config's")
     # Measured on 2 cores (pick, 160 steps): 2 processes 1.13 vs 1 process 1.08 env steps/s, so 1 by default.
     p.add_argument("--workers", type=int, default=1, help="parallel env processes (pays off on many cores)")
@@ -283,13 +287,13 @@ def main(args: argparse.Namespace) -> int:
         from incom.heldout import heldout_error
         data = make_dataset([Path(d) for d in args.heldout], policy.config)
         result["heldout"] = heldout_error(policy, data, samples=args.heldout_samples) | {"data": args.heldout}
-        print(f"held-out action MSE {result['heldout']['mse']:.4f} (base {result['heldout']['mse_base']:.4f}, "
-              f"arm {result['heldout']['mse_arm']:.4f})")
+        print(f"held-out action MSE {result['heldout']['mse']:.4f} "
+              f"(base {result['heldout']['mse_base']:.4f}, arm {result['heldout']['mse_arm']:.4f})")
     out = Path(args.out) if args.out else Path(args.run) / "eval" / f"{args.task}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
     out.with_suffix(".md").write_text(markdown_table(result))
     at_end = "" if result["mean_at_end"] is None else f", at end {100 * result['mean_at_end']:.1f} %"
-    print(f"{args.task}: success once {100 * result['mean']:.1f} ± {100 * result['std']:.1f} %{at_end} over seeds "
-          f"{args.seeds} ({args.episodes} episodes each) -> {out}")
+    print(f"{args.task}: success once {100 * result['mean']:.1f} ± {100 * result['std']:.1f} %{at_end} "
+          f"over seeds {args.seeds} ({args.episodes} episodes each) -> {out}")
     return 0

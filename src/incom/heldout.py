@@ -1,8 +1,9 @@
-"""Held-out action error: how far a policy's predicted chunk is from the expert's on demos it never trained on.
+"""Held-out action error: how far a policy's predicted chunk is from the expert's on demos it never saw.
 
 Much cheaper than rollouts and still informative when a small CPU budget leaves every success rate near zero.
-The error is the mean squared error in the policy normaliser's units (each action dimension mapped to [-1, 1]),
-over valid target steps only (``action_mask``), reported for the whole action and its base / arm parts.
+The error is the mean squared error in the policy normaliser's units (each action dimension mapped to
+[-1, 1]), over valid target steps only (``action_mask``), reported for the whole action and its base / arm
+parts.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from incom.batch import OBS_KEYS
 
 
 def heldout_error(policy, dataset, *, samples: int = 128, batch_size: int = 16, seed: int = 0) -> dict:
-    """MSE of ``policy.predict_action_chunk`` against the dataset's target chunks on ``samples`` random windows."""
+    """MSE of ``policy.predict_action_chunk`` vs the dataset's target chunks on ``samples`` random windows."""
     if len(dataset) == 0:
         raise ValueError("heldout_error: the held-out dataset is empty")
     if samples < 1 or batch_size < 1:
@@ -29,8 +30,9 @@ def heldout_error(policy, dataset, *, samples: int = 128, batch_size: int = 16, 
     with torch.no_grad():
         for batch in tqdm(loader, desc="held-out error", leave=False, dynamic_ncols=True):
             obs = {k: v.to(policy.device) for k, v in batch.items() if k in OBS_KEYS}
-            noise_gen = g if policy.device.type == "cpu" else None  # a CPU generator cannot drive CUDA sampling
-            pred, target = policy.predict_action_chunk(obs, generator=noise_gen), batch["actions"].to(policy.device)
+            noise_gen = g if policy.device.type == "cpu" else None  # a CPU generator cannot drive CUDA
+            pred = policy.predict_action_chunk(obs, generator=noise_gen)
+            target = batch["actions"].to(policy.device)
             if pred.shape != target.shape:
                 raise ValueError(f"heldout_error: policy predicted {tuple(pred.shape)}, "
                                  f"targets are {tuple(target.shape)}")

@@ -14,7 +14,8 @@ class ActionHistory:
 
     def __init__(self, history: int, action_dim: int):
         if history < 0 or action_dim < 1:
-            raise ValueError(f"ActionHistory needs history >= 0 and action_dim >= 1, got {history}, {action_dim}")
+            raise ValueError("ActionHistory needs history >= 0 and action_dim >= 1, "
+                             f"got {history}, {action_dim}")
         self.history, self.action_dim = history, action_dim
         self._buf = np.zeros((history, action_dim), dtype=np.float32)
         self._count = 0

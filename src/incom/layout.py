@@ -9,9 +9,10 @@ from dataclasses import asdict, dataclass, field
 class ActionLayout:
     """Names the action vector's parts.
 
-    `absolute` lists the dimensions whose action is an absolute command (a joint or gripper target); every other
-    dimension is already a per-step increment (joint delta, base velocity). IDPPM's kinematic activity uses the
-    action itself for increments and the step-to-step difference for absolute dims (paper Eq. 2, "action increments").
+    `absolute` lists the dimensions whose action is an absolute command (a joint or gripper target); every
+    other dimension is already a per-step increment (joint delta, base velocity). IDPPM's kinematic activity
+    uses the action itself for increments and the step-to-step difference for absolute dims (paper Eq. 2,
+    "action increments").
     """
 
     name: str
@@ -25,9 +26,11 @@ class ActionLayout:
 
     def __post_init__(self):
         if not self.base or any(not 0 <= i < self.dim for i in self.base):
-            raise ValueError(f"layout {self.name!r}: base indices {self.base} out of range for dim {self.dim}")
+            raise ValueError(f"layout {self.name!r}: base indices {self.base} out of range "
+                             f"for dim {self.dim}")
         if any(not 0 <= i < self.dim for i in self.absolute):
-            raise ValueError(f"layout {self.name!r}: absolute indices {self.absolute} out of range for dim {self.dim}")
+            raise ValueError(f"layout {self.name!r}: absolute indices {self.absolute} out of range "
+                             f"for dim {self.dim}")
         if len(set(self.base)) != len(self.base):
             raise ValueError(f"layout {self.name!r}: repeated base indices {self.base}")
         if self.names and len(self.names) != self.dim:
@@ -56,7 +59,8 @@ FETCH = ActionLayout(
     name="fetch",
     dim=13,
     base=(11, 12),
-    names=tuple(f"arm_{i}" for i in range(7)) + ("gripper", "head_pan", "head_tilt", "torso", "base_vx", "base_wz"),
+    names=tuple(f"arm_{i}" for i in range(7))
+    + ("gripper", "head_pan", "head_tilt", "torso", "base_vx", "base_wz"),
     absolute=(7,),
     low=(-1.0,) * 13,
     high=(1.0,) * 13,
@@ -72,7 +76,8 @@ COBOT_MAGIC = ActionLayout(
     + tuple(f"right_{i}" for i in range(6)) + ("right_gripper", "base_v", "base_w"),
     absolute=tuple(range(14)),
 )
-"""AgileX Cobot-Magic: two 7-D absolute joint commands (6 joints + gripper each), then base linear/angular velocity."""
+"""AgileX Cobot-Magic: two 7-D absolute joint commands (6 joints + gripper each), then base linear/angular
+velocity."""
 
 LAYOUTS = {lay.name: lay for lay in (FETCH, COBOT_MAGIC)}
 

@@ -8,18 +8,18 @@ from torch import nn
 from incom.layout import ActionLayout
 
 STAT_KEYS = ("action_low", "action_high", "proprio_mean", "proprio_std")
-# A proprio entry that varies less than this in the data (rad, m, or per second) counts as constant: dividing by
-# its tiny std made a 1 cm drift at evaluation hundreds of sigmas (benchmarks/results/quickstart.md, session 5).
+# A proprio entry varying less than this in the data (rad, m, or per second) counts as constant: dividing by
+# its tiny std made a 1 cm evaluation drift hundreds of sigmas (benchmarks/results/quickstart.md, session 5).
 MIN_PROPRIO_STD = 1e-2
 
 
 class Normalizer(nn.Module):
-    """Maps actions to [-1, 1] by the data's min/max and proprio to zero mean, unit std (std >= MIN_PROPRIO_STD).
+    """Maps actions to [-1, 1] by the data's min/max, proprio to zero mean, unit std (std >= MIN_PROPRIO_STD).
 
     Stats are a dict with ``action_low``, ``action_high`` (A,) and ``proprio_mean``, ``proprio_std`` (S,). The
-    fitted action range, clipped to the layout's bounds when it has them, is what the policy can output: a joint the
-    demos barely moved cannot be driven far (LeRobot's MIN_MAX, diffusion_policy's limits), and one they never moved
-    is output as its constant.
+    fitted action range, clipped to the layout's bounds when it has them, is what the policy can output: a
+    joint the demos barely moved cannot be driven far (LeRobot's MIN_MAX, diffusion_policy's limits), and one
+    they never moved is output as its constant.
     """
 
     def __init__(self, action_dim: int, proprio_dim: int):
@@ -54,7 +54,8 @@ class Normalizer(nn.Module):
     def _action_scale(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         half = (self.action_high - self.action_low) / 2
         moved = half > 1e-6
-        return (self.action_high + self.action_low) / 2, torch.where(moved, half, torch.ones_like(half)), moved
+        return ((self.action_high + self.action_low) / 2, torch.where(moved, half, torch.ones_like(half)),
+                moved)
 
     def normalize_action(self, a: torch.Tensor) -> torch.Tensor:
         mid, half, _ = self._action_scale()  # a dimension that never moved maps to 0 instead of dividing by 0
@@ -65,7 +66,7 @@ class Normalizer(nn.Module):
         return torch.where(moved, a * half + mid, mid)  # ... and is output as its constant
 
     def normalize_proprio(self, s: torch.Tensor) -> torch.Tensor:
-        return (s - self.proprio_mean) / self.proprio_std.clamp_min(1e-6)  # unfitted / old checkpoints: as saved
+        return (s - self.proprio_mean) / self.proprio_std.clamp_min(1e-6)  # unfitted/old checkpoint: as saved
 
     def stats(self) -> dict[str, list[float]]:
         return {k: getattr(self, k).tolist() for k in STAT_KEYS}

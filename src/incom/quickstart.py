@@ -2,11 +2,12 @@
 
 Every stage is the public CLI command a user would type (printed before it runs), so the quick start is also a
 worked example. Re-running resumes: collection and training pick up where they stopped.
-Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16, 2400 steps) because a
-few thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps; lr 1e-3 fitted the demos better
-and did worse in closed loop (benchmarks/results/learning.md). The policy samples with
-``flow_temperature=0`` (deterministic chunks): 7 successes in 30 episodes against 3 with the sampled noise, same
-three checkpoints and scenes (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off: it did worse.
+Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16, 2400 steps)
+because a few thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps; lr 1e-3 fitted
+the demos better and did worse in closed loop (benchmarks/results/learning.md). The policy samples with
+``flow_temperature=0`` (deterministic chunks): 7 successes in 30 episodes against 3 with the sampled noise,
+same three checkpoints and scenes (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off:
+it did worse.
 """
 
 from __future__ import annotations
@@ -14,18 +15,25 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
+import subprocess
+import sys
 import time
 from pathlib import Path
 
-from incom.cli import main as cli
+
+def cli(argv: list[str]) -> int:
+    """One stage: the public command in its own process (its own threads, no import of the CLI here)."""
+    return subprocess.run([sys.executable, "-m", "incom", *argv], check=False).returncode
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--steps", type=int, default=2400, help="training steps")
-    p.add_argument("--perturb", type=float, default=0.0, help="collect --perturb: DART base bursts (0 = clean demos)")
-    p.add_argument("--flow-temperature", type=float, default=0.0, help="initial-noise scale of the flow sampler")
+    p.add_argument("--perturb", type=float, default=0.0,
+                   help="collect --perturb: DART base bursts (0 = clean demos)")
+    p.add_argument("--flow-temperature", type=float, default=0.0,
+                   help="initial-noise scale of the flow sampler")
     p.add_argument("--batch-size", type=int, default=16)
     # 20, not 10: at a ~20 % success rate, 10 episodes would show 0 successes about one run in nine.
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (one seed)")
@@ -67,7 +75,8 @@ def main(args) -> int:
     stage("plot", ["plot", "scale-weights", "--eval", str(result), "--out", str(plot)], timings)
     rate = json.loads(result.read_text())["mean"]
     print(f"\nquickstart done in {sum(timings.values()):.0f} s ({timings})\n"
-          f"  demos:        {demos}\n  run:          {run}  (TensorBoard: tensorboard --logdir {run / 'tb'})\n"
+          f"  demos:        {demos}\n"
+          f"  run:          {run}  (TensorBoard: tensorboard --logdir {run / 'tb'})\n"
           f"  evaluation:   {result}  success {rate:.0%} over {args.episodes} episodes\n"
           f"  scale weights plot: {plot}")
     return 0

@@ -4,7 +4,7 @@ An OpenMP team as wide as the machine collapses when another process holds one o
 region waits for the descheduled thread. So commands default to the cores idle at start-up (sampled from
 /proc/stat), at least one; ``--threads N`` overrides. OpenMP's wait policy is left to libgomp: PASSIVE threads
 made a step ~1.8x slower on an idle machine, ACTIVE ones spin a core even between steps, which a neighbour
-starting later would lose (``benchmarks/threads.py``; ``OMP_WAIT_POLICY=ACTIVE`` is the user's choice to make).
+starting later would lose (``benchmarks/threads.py``; ``OMP_WAIT_POLICY=ACTIVE`` is the user's to choose).
 """
 
 from __future__ import annotations

@@ -3,10 +3,11 @@
 Defaults follow the paper (App. Table "Training hyperparameters"): Adam, lr 1e-4, 1000 warm-up steps, cosine
 decay over the run, batch 64, 100k steps. The loss weights (lambda_scale/align/ent) live in the policy config.
 Gradient clipping at norm 1.0 is our choice (the paper does not say). ``--resume`` continues from the newest
-checkpoint with the same weights, optimiser, scheduler, EMA, RNG and data position, so a killed and resumed run
-ends bit-identical to an uninterrupted one (CPU; also with DataLoader workers when items are deterministic per index, as ``ManiSkillH5Dataset``'s are).
+checkpoint with the same weights, optimiser, scheduler, EMA, RNG and data position, so a killed and resumed
+run ends bit-identical to an uninterrupted one (CPU; also with DataLoader workers when items are deterministic
+per index, as ``ManiSkillH5Dataset``'s are).
 
-Multi-GPU: ``accelerate launch -m incom train ...``; ``--batch-size`` is the global batch, split over processes.
+Multi-GPU: ``accelerate launch -m incom train ...``; ``--batch-size`` is the global batch, split over ranks.
 """
 
 from __future__ import annotations
@@ -35,16 +36,17 @@ from incom.threads import add_threads_argument, set_threads
 
 PAPER_WARMUP = 1000
 # Settings that may change on --resume; every other one must match the run's train_config.json.
-RESUME_MUTABLE = {"out", "steps", "save_every", "keep", "log_every", "num_workers", "resume", "mixed_precision",
-                  "threads"}
+RESUME_MUTABLE = {"out", "steps", "save_every", "keep", "log_every", "num_workers", "resume",
+                  "mixed_precision", "threads"}
 SCALE_NAMES = ("w_S", "w_M", "w_D")
 
 
 class ResumableBatchSampler(Sampler):
-    """Endless batches of indices: epoch ``e`` is a permutation drawn from ``(seed, e)``, global step ``k`` takes
-    slice ``k mod batches_per_epoch`` of it, and each process its own part, so the position is the step alone."""
+    """Endless batches of indices: epoch ``e`` is a permutation drawn from ``(seed, e)``, global step ``k``
+    takes slice ``k mod batches_per_epoch`` of it, and each process its own part: the position is the step."""
 
-    def __init__(self, n: int, batch_size: int, seed: int, start_step: int = 0, rank: int = 0, world: int = 1):
+    def __init__(self, n: int, batch_size: int, seed: int, start_step: int = 0, rank: int = 0,
+                 world: int = 1):
         if batch_size % world:
             raise ValueError(f"--batch-size {batch_size} is not divisible by the {world} processes")
         if n < batch_size:
@@ -68,17 +70,17 @@ class ResumableBatchSampler(Sampler):
 
 
 def build_scheduler(optimizer: torch.optim.Optimizer, steps: int, warmup: int = PAPER_WARMUP):
-    """HF cosine-with-warm-up over ``steps``; a run shorter than the warm-up gets 10% of its steps as warm-up."""
+    """HF cosine-with-warm-up over ``steps``; a run shorter than the warm-up warms up for 10% of its steps."""
     from transformers import get_cosine_schedule_with_warmup
     if steps < warmup:
-        print(f"incom train: --steps {steps} < warm-up {warmup}; using warm-up {int(0.1 * steps)} (10% of steps)",
-              file=sys.stderr)
+        print(f"incom train: --steps {steps} < warm-up {warmup}; "
+              f"using warm-up {int(0.1 * steps)} (10% of steps)", file=sys.stderr)
         warmup = int(0.1 * steps)
     return get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=warmup, num_training_steps=steps)
 
 
 def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
-    """Adam (the paper's); the multi-tensor (foreach) update, one kernel per op for all parameters, not one each."""
+    """Adam (the paper's), multi-tensor (foreach) update: one kernel per op for all parameters."""
     return torch.optim.Adam(list(params), lr=lr, foreach=True)
 
 
@@ -94,7 +96,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--lr", type=float, default=1e-4)
     p.add_argument("--warmup", type=int, default=PAPER_WARMUP)
     p.add_argument("--grad-clip", type=float, default=1.0, help="max gradient norm; 0 disables")
-    p.add_argument("--ema", type=float, default=None, help="EMA decay (e.g. 0.999); saved weights are the EMA")
+    p.add_argument("--ema", type=float, default=None,
+                   help="EMA decay (e.g. 0.999); saved weights are the EMA")
     p.add_argument("--save-every", type=int, default=5000)
     p.add_argument("--keep", type=int, default=3, help="keep the newest K checkpoints")
     p.add_argument("--log-every", type=int, default=10)
@@ -132,7 +135,7 @@ def _resolve_resume(args: argparse.Namespace) -> argparse.Namespace:
 
 
 def _same_setting(key: str, old, new) -> bool:
-    """``--data`` folders compare as resolved paths (``demos/`` is ``demos``), every other setting by value."""
+    """``--data`` folders compare as resolved paths (``demos/`` is ``demos``), other settings by value."""
     if key == "data" and old and new:
         return [Path(d).resolve() for d in old] == [Path(d).resolve() for d in new]
     return new == old
@@ -147,7 +150,7 @@ def _build_policy(args, ckpt: Path | None):
 
 
 def _match_dataset(policy, dataset, args, acc):
-    """Take the proprio size from the data unless --set gave one; a different action size is a layout error."""
+    """The proprio size comes from the data unless --set gave one; another action size is a layout error."""
     from incom.policies import make_policy
     action_dim, proprio_dim = getattr(dataset, "action_dim", None), getattr(dataset, "proprio_dim", None)
     if action_dim is not None and action_dim != policy.config.action_dim:
@@ -222,7 +225,7 @@ class _Run:
         policy = self.acc.unwrap_model(self.policy)
         if self.ema is None:
             return policy
-        # AveragedModel averages parameters only; buffers (normaliser, running stats) come from the live model.
+        # AveragedModel averages parameters only; buffers (normaliser, running stats) come from the live one.
         for mine, live in zip(self.ema.module.buffers(), policy.buffers()):
             mine.copy_(live)
         return self.ema.module
@@ -297,8 +300,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _resume(out: Path, acc, keep: int) -> tuple[Path | None, dict | None]:
-    """The newest intact checkpoint and its trainer state (or none); then, once every process has read its own,
-    the main one deletes what killed writes and prunes left."""
+    """The newest intact checkpoint and its trainer state (or none); then, once every process has read its
+    own, the main one deletes what killed writes and prunes left."""
     ckpt, state = resume_point(out) or (None, None)
     acc.wait_for_everyone()
     if acc.is_main_process:
@@ -321,14 +324,16 @@ def _loop(run: _Run, loader: DataLoader, start: int, out: Path) -> None:
     from tqdm import tqdm
     args, acc = run.args, run.acc
     writer = SummaryWriter(str(out / "tb")) if acc.is_main_process else None
-    bar = tqdm(total=args.steps, initial=start, desc="train", disable=not acc.is_main_process, dynamic_ncols=True)
+    bar = tqdm(total=args.steps, initial=start, desc="train", disable=not acc.is_main_process,
+               dynamic_ncols=True)
     run.policy.train()
     batches, t0, step = iter(loader), time.perf_counter(), start
     while step < args.steps:
         batch = batch_to(next(batches), acc.device)
         loss, logs = run.policy(batch)
         acc.backward(loss)
-        grad_norm = acc.clip_grad_norm_(run.policy.parameters(), args.grad_clip) if args.grad_clip > 0 else None
+        grad_norm = (acc.clip_grad_norm_(run.policy.parameters(), args.grad_clip) if args.grad_clip > 0
+                     else None)
         run.optimizer.step()
         run.scheduler.step()
         run.optimizer.zero_grad(set_to_none=True)
@@ -344,7 +349,8 @@ def _loop(run: _Run, loader: DataLoader, start: int, out: Path) -> None:
                 scalars["grad_norm"] = float(grad_norm)
             for key, value in scalars.items():
                 writer.add_scalar(key, value, step)
-            bar.set_postfix({k.split("/")[-1]: f"{v:.4g}" for k, v in scalars.items() if k.startswith("loss/")})
+            bar.set_postfix({k.split("/")[-1]: f"{v:.4g}" for k, v in scalars.items()
+                             if k.startswith("loss/")})
         if step % args.save_every == 0 or step == args.steps:
             _save(run, step, out)
     bar.close()

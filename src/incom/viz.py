@@ -2,12 +2,12 @@
 
 - ``scale-weights``: IDPPM's w_S, w_M, w_D over one evaluation episode, base / arm motion shaded
   (App. "Multi-scale Modulation Weights Analysis").
-- ``attention``: head-averaged patch-to-patch attention of the shallow / mid / deep layers for five query patches,
-  a 3×5 grid of heat maps over the image with white hollow circles at the query centres (App. "Visualization
-  Analysis of Feature Receptive Field and Multi-scale Spatial Attention").
+- ``attention``: head-averaged patch-to-patch attention of the shallow / mid / deep layers for five query
+  patches, a 3×5 grid of heat maps over the image with white hollow circles at the query centres (App.
+  "Visualization Analysis of Feature Receptive Field and Multi-scale Spatial Attention").
 - ``success``: grouped bar chart of mean ± std success rate per (method, task).
-- ``learning-curve``: held-out action MSE (and success rate) of every checkpoint against training samples seen,
-  per label the mean over its runs (training seeds) with a min-max band and each run as a thin line
+- ``learning-curve``: held-out action MSE (and success rate) of every checkpoint against training samples
+  seen, per label the mean over its runs (training seeds) with a min-max band and each run as a thin line
   (``incom.curve`` measures and caches the figures).
 
 ``success`` reads ``incom eval`` result JSONs (``task``, ``policy``, ``mean``, ``std``, optional ``run``) and
@@ -68,9 +68,9 @@ def motion_segments(actions, layout, base_threshold: float = 0.05,
                     arm_threshold: float = 0.05) -> dict[str, list[tuple[int, int]]]:
     """Steps where the base / the arm moves, as ``{"base": [(start, end), ...], "arm": [...]}``.
 
-    A part moves where the L2 norm of its per-step increment exceeds its threshold; the increment is the action
-    itself for increment parts and the step-to-step difference for absolute ones (as IDPPM's Eq. 2). Gripper
-    dims are left out of the arm: on Fetch the gripper command is an absolute finger target, never zero.
+    A part moves where the L2 norm of its per-step increment exceeds its threshold; the increment is the
+    action itself for increment parts and the step-to-step difference for absolute ones (as IDPPM's Eq. 2).
+    Gripper dims are left out of the arm: on Fetch the gripper command is an absolute finger target, never 0.
     """
     a = np.asarray(actions, dtype=np.float64)
     if a.ndim != 2 or a.shape[1] != layout.dim:
@@ -100,7 +100,8 @@ def load_episode(path, episode: int = 0) -> tuple[dict, dict]:
                          "is not an InCoM run)")
     w, a = np.asarray(rec["scale_weights"], float), np.asarray(rec.get("actions", []), float)
     if w.ndim != 2 or w.shape[1] != 3:
-        raise ValueError(f"{path}: episode {episode} field 'scale_weights' must be (T, 3), got shape {w.shape}")
+        raise ValueError(f"{path}: episode {episode} field 'scale_weights' must be (T, 3), "
+                         f"got shape {w.shape}")
     if a.ndim != 2 or len(a) != len(w):
         raise ValueError(f"{path}: episode {episode} field 'actions' has shape {a.shape}, expected "
                          f"({len(w)}, A) to match 'scale_weights'")
@@ -129,7 +130,8 @@ def plot_scale_weights(path, out, episode: int = 0, layout: str | None = None, b
     fig, ax = plt.subplots(figsize=(8, 3.6))
     for part, colour in (("base", "tab:blue"), ("arm", "tab:orange")):
         for i, (s, e) in enumerate(segs[part]):
-            ax.axvspan(s - 0.5, e - 0.5, color=colour, alpha=0.15, lw=0, label=f"{part} moving" if i == 0 else None)
+            ax.axvspan(s - 0.5, e - 0.5, color=colour, alpha=0.15, lw=0,
+                       label=f"{part} moving" if i == 0 else None)
     steps = np.arange(len(w))
     for k, (name, colour) in enumerate(zip(WEIGHT_NAMES, ("tab:red", "tab:green", "tab:purple"))):
         ax.plot(steps, w[:, k], color=colour, lw=1.8, label=name)
@@ -144,7 +146,7 @@ def plot_scale_weights(path, out, episode: int = 0, layout: str | None = None, b
 # --- attention ----------------------------------------------------------------------------------------------
 
 def query_patches(grid: int) -> list[tuple[int, int]]:
-    """(row, col) of the image centre and four patches near the corners, ~1/5 of the grid in from the border."""
+    """(row, col) of the image centre and four patches near the corners, ~1/5 of the grid in from the edge."""
     m = max(1, round(grid / 5))  # off the border row/column: ViT edge effects (paper App.)
     c, far = grid // 2, grid - 1 - m
     return [(c, c), (m, m), (m, far), (far, m), (far, far)]
@@ -190,7 +192,8 @@ def plot_attention(vision, image: np.ndarray, out, note: str = "") -> Path:
     H, W = image.shape[:2]
     g = vision.grid
     plt = _pyplot()
-    fig, axes = plt.subplots(len(maps), len(queries), figsize=(2.2 * len(queries), 2.2 * len(maps)), squeeze=False)
+    fig, axes = plt.subplots(len(maps), len(queries), figsize=(2.2 * len(queries), 2.2 * len(maps)),
+                             squeeze=False)
     for i, row in enumerate(axes):
         for j, ax in enumerate(row):
             m = maps[i, j]
@@ -212,7 +215,7 @@ def plot_attention(vision, image: np.ndarray, out, note: str = "") -> Path:
 
 
 def load_vision(run: str | None, preset: str | None, seed: int = 0):
-    """The ``VisionEncoder`` of a saved policy (run / checkpoint / policy dir), or of a random-init InCoM preset."""
+    """The ``VisionEncoder`` of a saved policy (run, checkpoint or policy dir) or of a fresh InCoM preset."""
     import torch
 
     from incom.model.vision import VisionEncoder
@@ -226,7 +229,7 @@ def load_vision(run: str | None, preset: str | None, seed: int = 0):
         torch.manual_seed(seed)
         policy = policy_class("incom").from_preset(preset)
     vision = getattr(policy, "vision", None)
-    if not isinstance(vision, VisionEncoder):  # a wrong --run is bad input: ValueError, like the rest of the CLI
+    if not isinstance(vision, VisionEncoder):  # a wrong --run is bad input: ValueError, as in the CLI
         raise ValueError(f"policy {policy.name!r} ({run or preset}) has no ViT encoder (policy.vision)")  # noqa: TRY004
     return vision.eval()
 
@@ -241,12 +244,14 @@ def success_rows(paths) -> list[dict]:
         if isinstance(data, dict) and "rows" in data:
             found = data["rows"]
         elif isinstance(data, dict) and {"task", "policy", "mean", "std"} <= data.keys():
-            found = [{"method": data["policy"], "task": data["task"], "mean": data["mean"], "std": data["std"],
-                      "run": data.get("run")}]
+            found = [{"method": data["policy"], "task": data["task"], "mean": data["mean"],
+                      "std": data["std"], "run": data.get("run")}]
         else:
-            raise ValueError(f"{path}: neither an eval result (task, policy, mean, std) nor a tables JSON (rows)")
+            raise ValueError(f"{path}: neither an eval result (task, policy, mean, std) "
+                             "nor a tables JSON (rows)")
         for k, row in enumerate(found):
-            missing = [f for f in ("method", "task", "mean", "std") if not isinstance(row, dict) or f not in row]
+            missing = [f for f in ("method", "task", "mean", "std")
+                       if not isinstance(row, dict) or f not in row]
             if missing:
                 raise ValueError(f"{path}: row {k} lacks field(s) {missing}")
             for f in ("mean", "std"):
@@ -349,7 +354,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--eval", required=True, help="an `incom eval` result JSON of an InCoM run")
     s.add_argument("--episode", type=int, default=0, help="index into the file's episodes list")
     s.add_argument("--layout", default=None, help="action layout (default: inferred from the action size)")
-    s.add_argument("--base-threshold", type=float, default=0.05, help="base moves where |a_base| exceeds this")
+    s.add_argument("--base-threshold", type=float, default=0.05,
+                   help="base moves where |a_base| exceeds this")
     s.add_argument("--arm-threshold", type=float, default=0.05, help="arm moves where |a_arm| exceeds this")
     s.add_argument("--out", default="scale_weights.png")
     a = sub.add_parser("attention", help="3x5 patch-to-patch attention heat maps (shallow/mid/deep)")

@@ -57,7 +57,7 @@ def test_data_loader(tmp_path, monkeypatch):
     get = type(ds).__getitem__
     monkeypatch.setattr(type(ds), "__getitem__", lambda self, i: calls.append(i) or get(self, i))
     result = run(tmp_path, "--policy", "test_mlp", "--data", str(demos), "--after-epoch")
-    assert result["after_epoch"] and len(calls) >= len(ds) // 2 * 2 + 2  # an untimed epoch, then the timed step
+    assert result["after_epoch"] and len(calls) >= len(ds) // 2 * 2 + 2  # untimed epoch, then the timed step
 
 
 def test_profiled_step_keeps_numerics():

@@ -1,4 +1,4 @@
-"""Synthetic ManiSkill ``RecordEpisode``-layout h5 demos (and raw observations) with known, checkable values."""
+"""Synthetic ManiSkill ``RecordEpisode``-layout h5 demos (and raw observations) of known, checkable values."""
 
 from __future__ import annotations
 
@@ -47,8 +47,8 @@ def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, ca
                   record_root: bool = True, env_id: str = "Synthetic-v0") -> Path:
     """Write episodes of the given action counts in RecordEpisode layout (+ json sidecar); returns the path.
 
-    Cameras sit 1.0 / 1.1 m above the base looking along its heading; ``root`` = (x, y, z, yaw) moves the robot's
-    articulation root (recorded in env_states unless ``record_root`` is False).
+    Cameras sit 1.0 / 1.1 m above the base looking along its heading; ``root`` = (x, y, z, yaw) moves the
+    robot's articulation root (recorded in env_states unless ``record_root`` is False).
     """
     rng = np.random.default_rng(seed)
     path = Path(path)
@@ -79,8 +79,8 @@ def write_demo_h5(path: Path, lengths=(5, 12), *, A: int = 13, img: int = 32, ca
                 cam_pos = np.concatenate([base_xy, np.full((T + 1, 1), rz + 1.0 + 0.1 * cam_i)], axis=1)
                 g[f"obs/sensor_param/{cam}/extrinsic_cv"] = np.stack(
                     [look_forward_extrinsic(p, y) for p, y in zip(cam_pos, heading)]).astype(np.float32)
-                g[f"obs/sensor_param/{cam}/intrinsic_cv"] = np.broadcast_to(intrinsic(img), (T + 1, 3, 3)).astype(
-                    np.float32)
+                g[f"obs/sensor_param/{cam}/intrinsic_cv"] = np.broadcast_to(intrinsic(img),
+                                                                            (T + 1, 3, 3)).astype(np.float32)
                 g[f"obs/sensor_param/{cam}/cam2world_gl"] = np.broadcast_to(np.eye(4), (T + 1, 4, 4))
             ok = bool(successes[k]) if successes is not None else True
             g["success"] = np.arange(T) == T - 1 if ok else np.zeros(T, bool)

@@ -23,10 +23,11 @@ def test_layout_on_disk_is_lerobot_v3(synthetic):
     root, _ = synthetic
     info = json.loads((root / "meta/info.json").read_text())
     assert info["codebase_version"] == "v3.0"
-    assert sorted(p.name for p in (root / "data/chunk-000").iterdir()) == ["file-000.parquet", "file-001.parquet"]
+    assert (sorted(p.name for p in (root / "data/chunk-000").iterdir())
+            == ["file-000.parquet", "file-001.parquet"])
     assert (root / "videos/observation.images.cam_high/chunk-000/file-001.mp4").is_file()
     eps = pq.read_table(root / "meta/episodes/chunk-000/file-000.parquet").to_pylist()
-    assert eps[1]["videos/observation.images.cam_high/from_timestamp"] == pytest.approx(0.5)  # 2nd in its file
+    assert eps[1]["videos/observation.images.cam_high/from_timestamp"] == pytest.approx(0.5)  # 2nd in file
 
 
 def test_exact_values_back_for_every_frame(synthetic):
@@ -44,7 +45,8 @@ def test_exact_values_back_for_every_frame(synthetic):
             np.testing.assert_array_equal(item["proprio"].numpy(), ep["state"][t])
             for v, cam in enumerate(ds.cameras):
                 # libx264rgb crf 0 / ffv1: lossless, so the tolerance is zero.
-                np.testing.assert_array_equal(item["images"][v].permute(1, 2, 0).numpy(), ep["images"][cam][t])
+                np.testing.assert_array_equal(item["images"][v].permute(1, 2, 0).numpy(),
+                                              ep["images"][cam][t])
                 np.testing.assert_array_equal(item["depth"][v].numpy(),
                                               ep["depth_mm"][cam][t].astype(np.float32) / 1000)
                 np.testing.assert_array_equal(item["cam_to_base"][v].numpy(), ep["cam_to_base"][cam][t])
@@ -54,7 +56,8 @@ def test_exact_values_back_for_every_frame(synthetic):
             n_past = min(H, t)
             assert item["history_mask"].tolist() == [k >= H - n_past for k in range(H)]
             if n_past:
-                np.testing.assert_array_equal(item["action_history"][H - n_past:].numpy(), ep["action"][t - n_past:t])
+                np.testing.assert_array_equal(item["action_history"][H - n_past:].numpy(),
+                                              ep["action"][t - n_past:t])
             assert item["point_cloud"].shape == (128, 3) and item["point_mask"].all()
 
 
@@ -83,7 +86,8 @@ def test_camera_subset_and_unknown_camera(synthetic):
     root, eps = synthetic
     ds = LeRobotDataset(root, cameras=["cam_left_wrist"])
     assert ds[0]["images"].shape == (1, 3, 32, 32)
-    np.testing.assert_array_equal(ds[0]["images"][0].permute(1, 2, 0).numpy(), eps[0]["images"]["cam_left_wrist"][0])
+    np.testing.assert_array_equal(ds[0]["images"][0].permute(1, 2, 0).numpy(),
+                                  eps[0]["images"]["cam_left_wrist"][0])
     with pytest.raises(ValueError, match="cam_nope"):
         LeRobotDataset(root, cameras=["cam_nope"])
 

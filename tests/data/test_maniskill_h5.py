@@ -32,8 +32,10 @@ def test_sample_exact_values(demo_h5, synth):
         g = f["traj_1/obs"]
         proprio = np.concatenate([g["agent/qpos"][3], g["agent/qvel"][3], g["extra/tcp_pose_wrt_base"][3]])
         np.testing.assert_array_equal(s["proprio"].numpy(), proprio)
-        np.testing.assert_array_equal(s["images"][1].numpy(), g["sensor_data/fetch_hand/rgb"][3].transpose(2, 0, 1))
-        np.testing.assert_allclose(s["depth"][0].numpy(), g["sensor_data/fetch_head/depth"][3, ..., 0] / 1000.0)
+        np.testing.assert_array_equal(s["images"][1].numpy(),
+                                      g["sensor_data/fetch_hand/rgb"][3].transpose(2, 0, 1))
+        np.testing.assert_allclose(s["depth"][0].numpy(),
+                                   g["sensor_data/fetch_head/depth"][3, ..., 0] / 1000.0)
     assert_cameras_on_base(s["cam_to_base"])
 
 
@@ -51,7 +53,8 @@ def test_moved_robot_root_from_env_states_or_default(make_h5):
     assert_cameras_on_base(recorded[2]["cam_to_base"])
     path = make_h5("norec.h5", lengths=(4,), root=root, record_root=False)
     q = [np.cos(root[3] / 2), 0, 0, np.sin(root[3] / 2)]
-    assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16, default_root_pose=[*root[:3], *q])[2]["cam_to_base"])
+    assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16,
+                                              default_root_pose=[*root[:3], *q])[2]["cam_to_base"])
     with pytest.raises(AssertionError):  # assuming the root at the origin would misplace the cameras
         assert_cameras_on_base(ManiSkillH5Dataset([path], n_points=16)[2]["cam_to_base"])
     mshab = make_h5("mshab.h5", lengths=(4,), root=(-1.0, 0.0, 0.02, 0.0), record_root=False,
@@ -82,7 +85,8 @@ def test_dataloader_workers_collate_to_valid_batches(demo_h5):
 
 
 def test_point_sampling_deterministic_per_seed_and_index(demo_h5):
-    a, b = ManiSkillH5Dataset([demo_h5], n_points=64, seed=1), ManiSkillH5Dataset([demo_h5], n_points=64, seed=1)
+    a = ManiSkillH5Dataset([demo_h5], n_points=64, seed=1)
+    b = ManiSkillH5Dataset([demo_h5], n_points=64, seed=1)
     c = ManiSkillH5Dataset([demo_h5], n_points=64, seed=2)
     torch.testing.assert_close(a[7]["point_cloud"], b[7]["point_cloud"])
     torch.testing.assert_close(a[7]["point_cloud"], a[7]["point_cloud"])
@@ -129,7 +133,8 @@ def test_stats_stream_and_round_trip(demo_h5, synth, tmp_path):
     np.testing.assert_array_equal(st["action_high"], synth.action_value(1, 11, 13))
     with h5py.File(demo_h5) as f:
         rows = [np.concatenate([f[f"traj_{k}/obs/agent/qpos"][:T], f[f"traj_{k}/obs/agent/qvel"][:T],
-                                f[f"traj_{k}/obs/extra/tcp_pose_wrt_base"][:T]], 1) for k, T in ((0, 5), (1, 12))]
+                                f[f"traj_{k}/obs/extra/tcp_pose_wrt_base"][:T]], 1)
+                for k, T in ((0, 5), (1, 12))]
     rows = np.concatenate(rows).astype(np.float64)
     np.testing.assert_allclose(st["proprio_mean"], rows.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(st["proprio_std"], rows.std(0), rtol=1e-4, atol=1e-6)
@@ -149,7 +154,8 @@ def test_folders_success_only_and_make_dataset(make_h5, tmp_path):
     assert isinstance(ds, ManiSkillH5Dataset) and ds[0]["actions"].shape == (3, 13)
     assert ds[0]["action_history"].shape == (2, 13) and ds[0]["point_cloud"].shape == (1024, 3)
     from incom.policies.incom import InComConfig, PointsConfig  # the count nests in InCoM's config
-    assert make_dataset(tmp_path, InComConfig(points=PointsConfig(n_points=300)))[0]["point_cloud"].shape == (300, 3)
+    ds = make_dataset(tmp_path, InComConfig(points=PointsConfig(n_points=300)))
+    assert ds[0]["point_cloud"].shape == (300, 3)
     (tmp_path / "lr" / "meta").mkdir(parents=True)
     (tmp_path / "lr" / "meta" / "info.json").write_text("{}")
     with pytest.raises(ValueError, match="cannot mix"):
@@ -222,10 +228,13 @@ def test_wrong_layout_names_file_and_episode(make_h5, change, message):
 
 def test_short_episodes_and_sidecar_mismatch(make_h5):
     path = make_h5("short.h5", lengths=(5, 12))
-    with pytest.raises(ValueError, match=r"short.h5 traj_0: episode has 5 actions, shorter than min_episode_length=8"):
+    with pytest.raises(ValueError,
+                       match=r"short.h5 traj_0: episode has 5 actions, shorter than min_episode_length=8"):
         ManiSkillH5Dataset([path], min_episode_length=8)
-    edit(path, lambda f: (f.__delitem__("traj_1/actions"), f.create_dataset("traj_1/actions", data=np.zeros((11, 13)))))
-    with pytest.raises(ValueError, match=r"short.h5 traj_1: 11 actions but the sidecar says elapsed_steps=12"):
+    edit(path, lambda f: (f.__delitem__("traj_1/actions"),
+                          f.create_dataset("traj_1/actions", data=np.zeros((11, 13)))))
+    with pytest.raises(ValueError,
+                       match=r"short.h5 traj_1: 11 actions but the sidecar says elapsed_steps=12"):
         ManiSkillH5Dataset([path])
 
 
@@ -240,7 +249,8 @@ def test_bad_paths_and_sidecar_name_the_file(make_h5, tmp_path):
     with pytest.raises(ValueError, match="side.json: not a ManiSkill trajectory sidecar"):
         ManiSkillH5Dataset([path])
     path.with_suffix(".json").write_text('{"episodes": [{"episode_id": 0}, {"episode_id": 7}]}')
-    with pytest.raises(ValueError, match=r"side.h5: sidecar lists episodes missing from the h5 file: \['traj_7'\]"):
+    with pytest.raises(ValueError,
+                       match=r"side.h5: sidecar lists episodes missing from the h5 file: \['traj_7'\]"):
         ManiSkillH5Dataset([path])
 
 

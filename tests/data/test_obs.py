@@ -11,7 +11,7 @@ IMG = 32
 
 
 def raw_obs(synth, base=(1.0, 2.0, math.pi / 2), cam_offset=0.5, depth_mm=2000, batch=False, torch_in=False):
-    """Base at (x, y, yaw); both cameras 1 m up, ``cam_offset`` ahead of the base, looking along its heading."""
+    """Base at (x, y, yaw); both cameras 1 m up, ``cam_offset`` ahead of the base, facing its heading."""
     x, y, yaw = base
     qpos = np.zeros(15, np.float32)
     qpos[:3] = base
@@ -23,7 +23,8 @@ def raw_obs(synth, base=(1.0, 2.0, math.pi / 2), cam_offset=0.5, depth_mm=2000, 
                    "cam2world_gl": np.eye(4)}
     raw = {"agent": {"qpos": qpos, "qvel": np.arange(15, dtype=np.float32)},
            "extra": {"tcp_pose_wrt_base": np.arange(7, dtype=np.float32) + 100,
-                     "obj_pose_wrt_base": np.ones(7), "goal_pos_wrt_base": np.ones(3), "is_grasped": np.array(True)},
+                     "obj_pose_wrt_base": np.ones(7), "goal_pos_wrt_base": np.ones(3),
+                     "is_grasped": np.array(True)},
            "sensor_data": {"fetch_head": cam(), "fetch_hand": cam()},
            "sensor_param": {"fetch_head": par(), "fetch_hand": par()}}
 
@@ -58,7 +59,8 @@ def test_privileged_extras_never_reach_proprio(synth):
         raw["extra"][key] = np.full_like(np.asarray(raw["extra"][key], float), 7.0)
     np.testing.assert_array_equal(convert_obs(raw)["proprio"], out["proprio"])
     assert {"obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped"} <= PRIVILEGED_EXTRA_KEYS
-    assert is_privileged("cube_pose") and is_privileged("target_pos") and not is_privileged("tcp_pose_wrt_base")
+    assert (is_privileged("cube_pose") and is_privileged("target_pos")
+            and not is_privileged("tcp_pose_wrt_base"))
 
 
 def test_torch_batched_input_matches_numpy(synth):
@@ -99,7 +101,8 @@ def test_missing_camera_names_it_and_the_present_ones(synth):
 
 def test_cameras_of_different_sizes_are_rejected(synth):
     raw = raw_obs(synth)
-    raw["sensor_data"]["fetch_hand"] = {"rgb": np.zeros((16, 16, 3), np.uint8), "depth": np.ones((16, 16, 1), np.int16)}
+    raw["sensor_data"]["fetch_hand"] = {"rgb": np.zeros((16, 16, 3), np.uint8),
+                                        "depth": np.ones((16, 16, 1), np.int16)}
     with pytest.raises(ValueError, match="different image shapes"):
         convert_obs(raw)
 
@@ -140,5 +143,6 @@ def test_cam_to_base_matches_maniskill_fetch():
         env.close()
     for v, cam in enumerate(("fetch_head", "fetch_hand")):
         cam_to_world = raw["sensor_param"][cam]["cam2world_gl"][0].numpy() @ np.diag([1, -1, -1, 1])
-        np.testing.assert_allclose(out["cam_to_base"][v], np.linalg.inv(base_to_world) @ cam_to_world, atol=1e-4)
+        np.testing.assert_allclose(out["cam_to_base"][v], np.linalg.inv(base_to_world) @ cam_to_world,
+                                   atol=1e-4)
     assert out["point_cloud"][out["point_mask"]][:, 2].min() > -0.01

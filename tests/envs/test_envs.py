@@ -113,7 +113,8 @@ def test_no_privileged_observations(lite_env):
     # proprio is exactly qpos, qvel and forward kinematics; object/goal pose and grasp flag are left out
     np.testing.assert_allclose(obs["proprio"][:15], q, atol=1e-6)
     np.testing.assert_allclose(obs["proprio"][30:], tcp, atol=1e-6)
-    assert {"obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped"} <= set(raw["extra"]) & PRIVILEGED_EXTRA_KEYS
+    assert ({"obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped"}
+            <= set(raw["extra"]) & PRIVILEGED_EXTRA_KEYS)
     # the goal is shown only as a visible marker: red pixels in the head view
     red = (obs["images"][0, 0] > 150) & (obs["images"][0, 1] < 60) & (obs["images"][0, 2] < 60)
     assert red.sum() > 3
@@ -164,12 +165,12 @@ def test_perturbed_collection_labels_with_the_expert_and_keeps_what_ran(lite_env
     with h5py.File(tmp_path / "HabLitePlace-v0_seed000000.h5") as f:
         g = f["traj_0"]
         labels, ran = g["actions"][:], g["executed_actions"][:]
-        assert json.loads(g.attrs["incom_perturbation"]) == {"kind": "base_bursts", "scale": 0.3, "rate": 0.05,
-                                                             "length": 5}
+        assert json.loads(g.attrs["incom_perturbation"]) == {"kind": "base_bursts", "scale": 0.3,
+                                                             "rate": 0.05, "length": 5}
     diff = ran - labels
     assert labels.shape == ran.shape and np.all(diff[:, :11] == 0)  # only the base is perturbed
     assert np.any(diff[:, 11:] != 0) and np.all(np.abs(ran) <= 1)
-    with pytest.raises(ValueError, match="perturbation"):  # no mixing of clean and perturbed demos in one folder
+    with pytest.raises(ValueError, match="perturbation"):  # no mix of clean and perturbed demos in one folder
         collect_demos("place", 2, tmp_path, seed=0, env=env.env)
 
 
@@ -179,14 +180,14 @@ def _read(node, t):
 
 @pytest.mark.sim
 def test_blind_steps_reach_the_same_state_as_observed_ones(lite_env):
-    """Skipping the cameras between re-plans changes nothing physical: same qpos, success and elapsed steps."""
+    """Skipping the cameras between re-plans changes nothing physical: same qpos, success, elapsed steps."""
     env = lite_env("close")
     actions = np.random.default_rng(5).uniform(-1, 1, (6, 13))
 
     def run(blind):
         env.reset(seed=3)
         for i, a in enumerate(actions):
-            obs, reward, term, trunc, info = env.step(a, observe=not (blind and i < 5))
+            obs, reward, _, trunc, info = env.step(a, observe=not (blind and i < 5))
             if blind and i < 5:
                 assert obs is None and reward == 0.0 and not trunc
         return obs, info, int(env.unwrapped.elapsed_steps[0])
@@ -213,5 +214,6 @@ def test_observe_after_blind_steps_equals_the_observed_step(lite_env):
     np.testing.assert_allclose(late["proprio"], seen["proprio"], atol=1e-6)
     np.testing.assert_array_equal(late["images"], seen["images"])
     np.testing.assert_array_equal(late["depth"], seen["depth"])
-    assert late["point_cloud"].shape == seen["point_cloud"].shape  # subsampled by the episode's generator, which
-    # advanced once per observation: the same cloud, another draw of its points
+    # Subsampled by the episode's generator, which advanced once per observation: the same cloud, another
+    # draw of its points.
+    assert late["point_cloud"].shape == seen["point_cloud"].shape

@@ -36,7 +36,8 @@ def test_protocol_result_schema_and_rates(forward_policy):
     assert 3 <= ep["success_step"] <= 8 and ep["steps"] == 30  # MS-HAB's protocol: run to the env's length
     assert ep["success_once"] and ep["success_at_end"] and res["mean_at_end"] == 1.0
     assert len(ep["actions"]) == ep["steps"] and len(ep["actions"][0]) == 13
-    assert len(ep["scale_weights"]) == ep["steps"] and sum(ep["scale_weights"][0]) == pytest.approx(1, abs=1e-3)
+    assert (len(ep["scale_weights"]) == ep["steps"]
+            and sum(ep["scale_weights"][0]) == pytest.approx(1, abs=1e-3))
     json.dumps(res)  # the whole record must be JSON-serialisable
 
 
@@ -59,7 +60,7 @@ def test_stop_at_success_ends_episodes_early_and_leaves_at_end_unmeasured(forwar
 
 def test_stationary_head_zeroes_head_actions_in_execution_and_history(forward_policy):
     with torch.no_grad():
-        forward_policy.net[-1].bias.view(forward_policy.config.horizon, -1)[:, 8:10] = 0.7  # head_pan, head_tilt
+        forward_policy.net[-1].bias.view(forward_policy.config.horizon, -1)[:, 8:10] = 0.7  # head pan, tilt
     moved = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, max_steps=4,
                      make_env=train_fakes.make_env)["episodes"][0]["actions"]
     held = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, max_steps=4,
@@ -71,7 +72,8 @@ def test_stationary_head_zeroes_head_actions_in_execution_and_history(forward_po
 def test_failing_task_runs_env_length_and_mean_std_over_seeds(forward_policy, monkeypatch):
     res = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=2, make_env=train_fakes.make_env)
     assert res["mean"] == 0.0 and all(e["steps"] == 30 for e in res["episodes"])  # FakeEnv length
-    table = markdown_table({**res, "seeds": {"0": 0.5, "1": 1.0}, "mean": 0.75, "std": 0.25, "seeds_at_end": None})
+    table = markdown_table({**res, "seeds": {"0": 0.5, "1": 1.0}, "mean": 0.75, "std": 0.25,
+                            "seeds_at_end": None})
     assert "| fake_never | test_mlp | success once | 50.0 | 100.0 | 75.0 ± 25.0 | 2 |" in table
 
 
@@ -127,7 +129,8 @@ def test_cli_writes_json_and_markdown(forward_policy, tmp_path):
     res = json.loads(out.read_text())
     assert SCHEMA | {"run", "command"} <= set(res) and set(res["seeds"]) == {"0", "1", "2"}
     assert len(res["episodes"]) == 6 and res["execute"] == 4
-    assert "| fake_reach | test_mlp | success once | 100.0 | 100.0 | 100.0 | 100.0 ± 0.0 | 2 |" in out.with_suffix(".md").read_text()
+    assert ("| fake_reach | test_mlp | success once | 100.0 | 100.0 | 100.0 | 100.0 ± 0.0 | 2 |"
+            in out.with_suffix(".md").read_text())
 
 
 @pytest.mark.sim
@@ -137,7 +140,8 @@ def test_real_env_one_short_episode(monkeypatch):
     train_fakes.install(monkeypatch)
     env = train_fakes.REAL_ENV_MAKE("pick", n_points=256)
     obs, _ = env.reset(seed=0)
-    policy = train_fakes.MLPPolicy(train_fakes.MLPConfig(proprio_dim=int(np.asarray(obs["proprio"]).shape[-1])))
+    proprio_dim = int(np.asarray(obs["proprio"]).shape[-1])
+    policy = train_fakes.MLPPolicy(train_fakes.MLPConfig(proprio_dim=proprio_dim))
     res = evaluate(policy.eval(), "pick", seeds=(0,), episodes=1, max_steps=10, n_points=256,
                    make_env=lambda task, **kw: env)
     ep = res["episodes"][0]
@@ -147,11 +151,11 @@ def test_real_env_one_short_episode(monkeypatch):
 def test_cli_set_overrides_inference_config_and_names_bad_keys(forward_policy, tmp_path):
     forward_policy.save(tmp_path / "policy")
     out = tmp_path / "r.json"
-    base = ["eval", "--run", str(tmp_path / "policy"), "--task", "fake_reach", "--episodes", "1", "--seeds", "0",
-            "--out", str(out)]
+    base = ["eval", "--run", str(tmp_path / "policy"), "--task", "fake_reach", "--episodes", "1",
+            "--seeds", "0", "--out", str(out)]
     assert cli_main(base + ["--set", "sleep_s=0.5"]) == 0
     assert json.loads(out.read_text())["overrides"] == {"sleep_s": 0.5}
     with pytest.raises(ValueError, match="cannot override.*nope"):
         cli_main(["--debug", *base, "--set", "nope=1"])
-    with pytest.raises(ValueError, match="does not match the config"):  # an architecture change, not inference
+    with pytest.raises(ValueError, match="does not match the config"):  # architecture, not inference
         cli_main(["--debug", *base, "--set", "hidden=64"])

@@ -3,7 +3,8 @@
 import importlib.util
 from pathlib import Path
 
-spec = importlib.util.spec_from_file_location("tables", Path(__file__).parents[2] / "benchmarks" / "tables.py")
+spec = importlib.util.spec_from_file_location("tables",
+                                              Path(__file__).parents[2] / "benchmarks" / "tables.py")
 tables = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tables)
 
@@ -23,7 +24,7 @@ def test_markdown_cells_means_and_missing_runs():
     assert "not run" in dp and dp.endswith("| - | - |")  # incomplete rows get no mean
     darm = next(line for line in lines if line.startswith("| w/o DARM"))
     assert darm == "| w/o DARM (Q-Former) | 75 ± 0 | 75.0 | - |"
-    ref = next(line for line in lines if line.startswith("| InCoM (full"))  # Table 3 shows the full model first
+    ref = next(line for line in lines if line.startswith("| InCoM (full"))  # Table 3: the full model first
     assert ref == "| InCoM (full, from Table 1) | 25 ± 0 · 0.300 | 25.0 | 0.300 |"
     assert lines.index(ref) < lines.index(darm)
     assert "Table 4" not in md  # no rows, no table

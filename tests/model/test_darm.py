@@ -40,7 +40,8 @@ def test_kl_rows_direction_hand_computed():
 
 def make_tokens(B=2, N=10, M=12, D=32, seed=0):
     g = torch.Generator().manual_seed(seed)
-    pts = TokenSet(torch.randn(B, N, D, generator=g), torch.rand(B, N, 3, generator=g), torch.ones(B, N, dtype=torch.bool))
+    pts = TokenSet(torch.randn(B, N, D, generator=g), torch.rand(B, N, 3, generator=g),
+                   torch.ones(B, N, dtype=torch.bool))
     pts.mask[1, 7:] = False
     patches = TokenSet(torch.randn(B, M, D, generator=g), torch.rand(B, M, 3, generator=g),
                        torch.ones(B, M, dtype=torch.bool))
@@ -71,10 +72,11 @@ def test_inference_without_losses_fuses_the_same_tokens(monkeypatch):
     torch.manual_seed(0)
     darm = DARM(32, DARMConfig(), PositionEncoder(32))
     pts, patches = make_tokens()
-    patches = [TokenSet(torch.randn_like(p.feats), p.pos, p.mask) for p in patches]  # distinct levels, one pos
+    patches = [TokenSet(torch.randn_like(p.feats), p.pos, p.mask) for p in patches]  # distinct levels, 1 pos
     fused, align, attn = darm(pts, patches)
     encoded = []
-    monkeypatch.setattr(darm.pos_encoder, "forward", lambda x, f=darm.pos_encoder.forward: encoded.append(x) or f(x))
+    monkeypatch.setattr(darm.pos_encoder, "forward",
+                        lambda x, f=darm.pos_encoder.forward: encoded.append(x) or f(x))
     monkeypatch.setattr("incom.model.darm.sinkhorn", lambda *a: pytest.fail("Sinkhorn ran at inference"))
     fast, none, attn_fast = darm(pts, patches, with_losses=False)
     assert align is not None and none is None

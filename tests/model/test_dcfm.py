@@ -10,8 +10,8 @@ B, TP, D = 2, 8, 32
 
 def inputs(seed=0):
     g = torch.Generator().manual_seed(seed)
-    return (torch.randn(B, TP, 13, generator=g), torch.rand(B, generator=g), torch.randn(B, 5, D, generator=g),
-            torch.ones(B, 5, dtype=torch.bool))
+    return (torch.randn(B, TP, 13, generator=g), torch.rand(B, generator=g),
+            torch.randn(B, 5, D, generator=g), torch.ones(B, 5, dtype=torch.bool))
 
 
 def decoder(**kw):
@@ -171,7 +171,8 @@ def test_sample_prediction_integrates_to_the_predicted_chunk_and_regresses_it():
     assert torch.allclose(out, target.expand(B, -1, -1), atol=1e-5)
     loss, _ = head.loss(c, m, target.expand(B, -1, -1).clone())
     assert loss.item() < 1e-10  # the loss is on the chunk itself, not the velocity
-    loss_v, _ = FlowHead(CleanChunk(target), FETCH, TP, prediction="velocity").loss(c, m, target.expand(B, -1, -1))
+    head_v = FlowHead(CleanChunk(target), FETCH, TP, prediction="velocity")
+    loss_v, _ = head_v.loss(c, m, target.expand(B, -1, -1))
     assert loss_v.item() > 0.1
     with pytest.raises(ValueError, match="prediction"):
         FlowHead(CleanChunk(target), FETCH, TP, prediction="epsilon")
@@ -189,7 +190,7 @@ def test_adaln_modulates_every_mode_and_starts_as_identity_blocks(mode):
         for blk in b.blocks:
             torch.nn.init.normal_(blk.ada[1].weight, std=0.1)
     assert not torch.allclose(dec(a, t, c, m, glob=g), dec(a, t, c, m, glob=g + 1.0))
-    assert not torch.allclose(dec(a, t, c, m, glob=g), dec(a, t + 0.3, c, m, glob=g))  # time reaches the blocks
+    assert not torch.allclose(dec(a, t, c, m, glob=g), dec(a, t + 0.3, c, m, glob=g))  # time reaches blocks
     with pytest.raises(ValueError, match="adaln"):
         dec(a, t, c, m)
 
@@ -247,7 +248,7 @@ def test_euler_plan_follows_weight_updates_and_skips_other_modes():
     glob, noise = torch.randn(B, D), torch.randn(B, TP, 13)
     with torch.no_grad():
         before = head.sample(cond, mask, noise=noise, glob=glob)
-        dec.base.blocks[0].ada[1].bias.add_(0.5)  # in place, as an optimiser step: the stacked copy must follow
+        dec.base.blocks[0].ada[1].bias.add_(0.5)  # in place, like an optimiser step: the stacked copy follows
         after = head.sample(cond, mask, noise=noise, glob=glob)
     assert not torch.allclose(before, after)
     with torch.no_grad():

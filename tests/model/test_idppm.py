@@ -62,9 +62,10 @@ def test_scale_loss_direction_and_entropy():
     kl_w_target = sum(w[k] * math.log(w[k] / target[0, k]) for k in range(3))
     kl_target_w = sum(target[0, k] * math.log(target[0, k] / w[k]) for k in range(3))
     assert scale_loss(logits, target, 0.0).item() == pytest.approx(float(kl_w_target), abs=1e-6)
-    assert abs(kl_w_target - kl_target_w) > 1e-2  # the two directions differ, so the check above means something
+    assert abs(kl_w_target - kl_target_w) > 1e-2  # the two directions differ: the check above means something
     neg_entropy = float((w * w.log()).sum())
-    assert scale_loss(logits, target, 0.1).item() == pytest.approx(float(kl_w_target) + 0.1 * neg_entropy, abs=1e-6)
+    assert scale_loss(logits, target, 0.1).item() == pytest.approx(float(kl_w_target) + 0.1 * neg_entropy,
+                                                                   abs=1e-6)
 
 
 def test_history_transformer_respects_mask_and_gater_shape():

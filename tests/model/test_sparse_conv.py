@@ -1,4 +1,4 @@
-"""The plain-PyTorch sparse convs must equal dense ``F.conv3d`` (values and gradients) at their output sites."""
+"""The plain-PyTorch sparse convs equal dense ``F.conv3d`` (values and gradients) at their output sites."""
 
 import pytest
 import torch
@@ -17,13 +17,13 @@ from incom.model.sparse_conv import (
 
 
 def random_sparse(B=3, C=5, extent=6, density=0.15, seed=0, dtype=torch.float64) -> SparseTensor:
-    """Random occupied voxels in [-extent, extent)³ per sample (negative coords), plus one far isolated voxel."""
+    """Random occupied voxels in [-extent, extent)³ per sample (negative coords) plus one far, lone voxel."""
     g = torch.Generator().manual_seed(seed)
     coords = []
     for b in range(B):
         occ = torch.rand(2 * extent, 2 * extent, 2 * extent, generator=g) < density
         xyz = occ.nonzero() - extent
-        xyz = torch.cat((xyz, torch.tensor([[-extent - 3 - b, extent + 3, -extent - 3]])))  # >= 3 from the rest
+        xyz = torch.cat((xyz, torch.tensor([[-extent - 3 - b, extent + 3, -extent - 3]])))  # >= 3 from others
         coords.append(torch.cat((torch.full((len(xyz), 1), b), xyz), dim=1))
     coords = torch.cat(coords)
     coords = coords[torch.randperm(len(coords), generator=g)]  # convs must not rely on input order
@@ -42,7 +42,7 @@ def to_dense(x: SparseTensor, feats: torch.Tensor, align: int = 1):
 
 
 def assert_close_scaled(a: torch.Tensor, b: torch.Tensor, tol: float) -> None:
-    """max |a - b| <= tol * max(1, max |b|): float32 sums of thousands of terms carry error relative to their scale."""
+    """max |a - b| <= tol * max(1, max |b|): float32 sums of many terms err in proportion to their scale."""
     err, scale = (a - b).abs().max().item(), max(1.0, b.abs().max().item())
     assert err <= tol * scale, f"max abs error {err:.3g} > {tol:g} * {scale:.3g}"
 

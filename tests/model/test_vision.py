@@ -4,7 +4,7 @@ import torch
 from incom.geometry import camera_rig
 from incom.model.vision import VisionConfig, VisionEncoder
 
-TINY = dict(hidden_size=48, num_layers=3, num_heads=2, image_size=56, levels=(1, 2, 3))
+TINY = {"hidden_size": 48, "num_layers": 3, "num_heads": 2, "image_size": 56, "levels": (1, 2, 3)}
 
 
 def test_levels_and_global_token_shapes():
@@ -37,7 +37,8 @@ def test_loads_pretrained_weights_from_a_local_folder(tmp_path):
     enc = VisionEncoder(VisionConfig(**TINY, finetune="frozen", pretrained_path=str(tmp_path)))
     assert torch.equal(enc.backbone.embeddings.cls_token, ref.embeddings.cls_token)
     with pytest.raises(ValueError, match="hidden, layers, patch"):
-        VisionEncoder(VisionConfig(**{**TINY, "num_layers": 4, "levels": (1, 2, 4)}, pretrained_path=str(tmp_path)))
+        VisionEncoder(VisionConfig(**{**TINY, "num_layers": 4, "levels": (1, 2, 4)},
+                                   pretrained_path=str(tmp_path)))
 
 
 def test_patch_positions_back_project_patch_centres():
@@ -54,4 +55,5 @@ def test_patch_positions_back_project_patch_centres():
     no_depth = enc.patch_positions(None, K, cam_to_base, (56, 56))
     holes = depth.clone()
     holes[..., :14, :14] = 0  # patch 0 has no valid depth -> fallback distance
-    assert torch.allclose(enc.patch_positions(holes, K, cam_to_base, (56, 56))[0, 0], no_depth[0, 0], atol=1e-5)
+    assert torch.allclose(enc.patch_positions(holes, K, cam_to_base, (56, 56))[0, 0], no_depth[0, 0],
+                          atol=1e-5)

@@ -20,7 +20,8 @@ NAMES = ("dp", "act", "wbvima")
 
 def _stats(policy: Policy) -> dict:
     A, S = policy.config.action_dim, policy.config.proprio_dim
-    return {"action_low": [-2.0] * A, "action_high": [4.0] * A, "proprio_mean": [0.5] * S, "proprio_std": [2.0] * S}
+    return {"action_low": [-2.0] * A, "action_high": [4.0] * A, "proprio_mean": [0.5] * S,
+            "proprio_std": [2.0] * S}
 
 
 @pytest.fixture(scope="module", params=NAMES)
@@ -45,7 +46,8 @@ def test_forward_loss_is_finite_and_backprops(policy):
 
 def test_predict_shape_and_units(policy):
     policy.eval()
-    out = policy.predict_action_chunk(random_batch(B=3, with_targets=False), generator=torch.Generator().manual_seed(1))
+    out = policy.predict_action_chunk(random_batch(B=3, with_targets=False),
+                                      generator=torch.Generator().manual_seed(1))
     assert out.shape == (3, 8, 13) and torch.isfinite(out).all()
     # normalised outputs live in about [-1, 1]; with low=-2, high=4 robot units are 1 + 3 * that
     assert out.min() > -2.0 - 3.0 and out.max() < 4.0 + 3.0
@@ -81,7 +83,8 @@ def test_batch_is_not_mutated(policy):
 
 
 @pytest.mark.parametrize("field,bad,needle", [
-    ("proprio", lambda b: b["proprio"].masked_fill(torch.ones_like(b["proprio"], dtype=torch.bool), float("nan")),
+    ("proprio",
+     lambda b: b["proprio"].masked_fill(torch.ones_like(b["proprio"], dtype=torch.bool), float("nan")),
      "proprio"),
     ("action_history", lambda b: b["action_history"][:, :3], "action_history"),
     ("actions", lambda b: b["actions"][..., :5], "actions"),

@@ -1,12 +1,13 @@
-"""Every registered policy honours the shared contract (LeRobot style)."""
+"""Every built-in policy honours the shared contract (LeRobot style)."""
 
 import pytest
 import torch
 
-from incom.policies import Policy, available_policies, make_policy
-from incom.testing import random_batch
+from incom.policies import Policy, make_policy
+from incom.testing import builtin_policies, random_batch
 
-POLICIES = available_policies()
+# Built-in only: the stand-ins other tests register (tests/serve/conftest.py) depend on collection order.
+POLICIES = builtin_policies()
 
 
 def batch_for(policy, B=2, seed=0):
@@ -47,8 +48,10 @@ def test_predict_shape_units_and_no_mutation(policy):
 
 def test_save_load_round_trip_gives_identical_actions(policy, tmp_path):
     policy.eval()
-    stats = {"action_low": [-2.0] * policy.config.action_dim, "action_high": [3.0] * policy.config.action_dim,
-             "proprio_mean": [0.5] * policy.config.proprio_dim, "proprio_std": [2.0] * policy.config.proprio_dim}
+    stats = {"action_low": [-2.0] * policy.config.action_dim,
+             "action_high": [3.0] * policy.config.action_dim,
+             "proprio_mean": [0.5] * policy.config.proprio_dim,
+             "proprio_std": [2.0] * policy.config.proprio_dim}
     if policy.layout.low is None:  # layouts with fixed bounds ignore fitted action ranges
         policy.set_normalization(stats)
     obs = batch_for(policy, seed=3)

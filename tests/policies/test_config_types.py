@@ -11,10 +11,11 @@ from incom.cli import build_parser
 from incom.config import from_dict, parse_overrides, replace, to_dict
 from incom.model.darm import DARMConfig
 from incom.model.vision import VisionConfig
-from incom.policies.base import available_policies, policy_class
+from incom.policies.base import policy_class
 from incom.policies.blocks.resnet import ResNetConfig
 from incom.policies.dp import DPConfig
 from incom.policies.incom import InComConfig, InComPolicy, PointsConfig
+from incom.testing import builtin_policies
 
 PRESETS = ("tiny", "paper")
 
@@ -129,7 +130,7 @@ def test_diffusion_inference_steps_cannot_exceed_training_steps():
 
 
 def preset_configs():
-    return [(name, preset) for name in available_policies() for preset in PRESETS]
+    return [(name, preset) for name in builtin_policies() for preset in PRESETS]  # not test stand-ins
 
 
 @pytest.mark.parametrize("name, preset", preset_configs())

@@ -74,13 +74,15 @@ def test_a_field_the_spec_needs_is_named_when_missing_and_really_read(policy):
 
 
 def test_the_specs_say_what_the_paper_policies_read():
-    specs = {n: policy_class(n).preset_config("tiny").batch_spec() for n in ("incom", "dp", "act", "wbvima", "mlp")}
+    specs = {n: policy_class(n).preset_config("tiny").batch_spec()
+             for n in ("incom", "dp", "act", "wbvima", "mlp")}
     assert set(specs["incom"].required) == {"proprio", "action_history", "point_cloud", "point_rgb", "images",
                                             "intrinsics", "cam_to_base"}
     assert all(not specs[n].needs_points and specs[n].needs_images for n in ("dp", "act"))
     assert specs["wbvima"].needs_points and not specs["wbvima"].needs_images
     assert set(specs["mlp"].required) == {"proprio", "action_history"}
-    assert specs["incom"].n_points == 1024 and specs["dp"].n_points is None and specs["mlp"].image_size is None
+    assert (specs["incom"].n_points == 1024 and specs["dp"].n_points is None
+            and specs["mlp"].image_size is None)
 
 
 def test_incom_without_rgb_does_not_need_point_rgb():
@@ -105,7 +107,7 @@ def test_spec_sizes_must_be_positive():
     assert BatchSpec(action_dim=13, horizon=8, history=8).cloud_points == 1024
 
 
-# --- garbage in: named errors ---------------------------------------------------------------------------------
+# --- garbage in: named errors ----------------------------------------------------------------------------
 def _rigid_broken(t):
     t = t.clone()
     t[..., :3, :3] *= 2  # a scaled "rotation"
@@ -175,7 +177,7 @@ def test_rotation_check_accepts_rounded_calibrations():
     assert validate_batch(batch, spec, train=True) == 2
 
 
-# --- NaN out: never ---------------------------------------------------------------------------------------------
+# --- NaN out: never --------------------------------------------------------------------------------------
 def test_non_finite_actions_are_an_error_not_a_result(policy, monkeypatch):
     monkeypatch.setattr(policy, "_predict_chunk", lambda obs, generator: torch.full((2, 8, 13), math.nan))
     with pytest.raises(NonFiniteActionError, match="non-finite"):

@@ -126,7 +126,8 @@ def _judge_actions(case: Case, out: torch.Tensor, spec) -> str | None:
         return "accepted, expected a ValueError"
     want = (len(case.batch["proprio"]), spec.horizon, spec.action_dim)
     if out.shape != want or out.dtype != torch.float32 or not torch.isfinite(out).all():
-        return f"bad actions: shape {tuple(out.shape)} (want {want}), {out.dtype}, finite {torch.isfinite(out).all()}"
+        return (f"bad actions: shape {tuple(out.shape)} (want {want}), {out.dtype}, "
+                f"finite {torch.isfinite(out).all()}")
     return None
 
 

@@ -214,7 +214,8 @@ def test_without_intent_token_the_history_reaches_the_decoder_only_through_the_s
     assert dropped.encode(b, dropped._normalized(b))["cond"].shape[1] == n_kept - 1
     # With fixed weights nothing else carries the history, so the chunk cannot depend on it (adaLN off: its
     # zero-initialised gates would hide the dependence at initialisation).
-    policy = micro(intent_token=False, adaln=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
+    policy = micro(intent_token=False, adaln=False, scale_weights="fixed_uniform",
+                   flow_temperature=0.0).eval()
     other = dict(b, action_history=b["action_history"].flip(1) * -1)
     assert torch.equal(policy.predict_action_chunk(b), policy.predict_action_chunk(other))
     with_token = micro(adaln=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
@@ -225,7 +226,7 @@ def test_proprio_dims_select_what_the_policy_reads(tmp_path):
     b = batch()
     b.pop("actions")
     keep = list(range(15)) + list(range(30, 37))  # Fetch: qpos and tcp pose, not qvel (15..29)
-    policy = micro(proprio_dims=keep, adaln=False, flow_temperature=0.0).eval()  # zero gates hide inputs at init
+    policy = micro(proprio_dims=keep, adaln=False, flow_temperature=0.0).eval()  # 0 gates hide inputs at init
     assert policy.config.proprio_dims == tuple(keep) and policy.proprio_in.in_features == len(keep)
     velocity, position = b["proprio"].clone(), b["proprio"].clone()
     velocity[:, 15:30] += 5.0
@@ -253,10 +254,10 @@ def _kinematic_batch(base=(0.0, 0.0), arm=0.0, gripper=None):
 
 
 @pytest.mark.parametrize("case,expect", [
-    (dict(), "uniform"),
-    (dict(base=(0.8, 0.0)), 2),  # driving -> D
-    (dict(arm=0.3), 0),  # arm only -> S
-    (dict(gripper=[1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, 1.0]), "not_D"),
+    ({}, "uniform"),
+    ({"base": (0.8, 0.0)}, 2),  # driving -> D
+    ({"arm": 0.3}, 0),  # arm only -> S
+    ({"gripper": [1.0, 1.0, 1.0, -1.0, -1.0, -1.0, 1.0, 1.0]}, "not_D"),
 ])
 def test_kinematic_target_through_forward_with_an_asymmetric_normaliser(case, expect):
     """w* from the raw history: min/max normalisation maps 0 away from 0, which must not count as motion."""

@@ -1,7 +1,7 @@
 """A misbehaving client for test_hardening, run as a process of its own (as a real one would be).
 
-``python serve_attacker.py PORT`` sends the bad frames below in turn, each on a fresh connection, until killed,
-and prints ``kind<TAB>outcome`` per frame: the close code the server hung up with, or its error reply.
+``python serve_attacker.py PORT`` sends the bad frames below in turn, each on a fresh connection, until
+killed, and prints ``kind<TAB>outcome`` per frame: the close code the server hung up with, or its error reply.
 """
 
 import sys

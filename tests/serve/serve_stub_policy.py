@@ -22,7 +22,8 @@ class LinearTestPolicy(Policy):
         x = self.proj(self.normalizer.normalize_proprio(batch["proprio"]))
         mask = batch.get("history_mask", torch.ones(batch["action_history"].shape[:2], dtype=torch.bool))
         past = (batch["action_history"] * mask[..., None]).sum(1, keepdim=True)
-        return self.normalizer.unnormalize_action(x.view(B, self.config.horizon, self.config.action_dim)) + past
+        return (self.normalizer.unnormalize_action(x.view(B, self.config.horizon, self.config.action_dim))
+                + past)
 
     def forward(self, batch):
         loss = nn.functional.mse_loss(self._predict(batch), batch["actions"])

@@ -18,7 +18,7 @@ class FakeClock:
 
 
 class FakeFuture:
-    """Ready ``latency`` seconds after submission on the fake clock; result() blocks by advancing the clock."""
+    """Ready ``latency`` seconds after submission on the fake clock; result() blocks, advancing the clock."""
 
     def __init__(self, clock, latency, value):
         self.clock, self.ready_at, self.value = clock, clock() + latency, value
@@ -49,8 +49,8 @@ class FakeServer:
 def run(latency: float, latency_guess: float, steps: int = 20):
     clock = FakeClock()
     srv = FakeServer(clock, latency)
-    broker = ActionChunkBroker(srv.request, A, control_hz=HZ, latency_s=latency_guess, margin_steps=1, ema=1.0,
-                               clock=clock, submit=srv.submit)
+    broker = ActionChunkBroker(srv.request, A, control_hz=HZ, latency_s=latency_guess, margin_steps=1,
+                               ema=1.0, clock=clock, submit=srv.submit)
     tick = iter(range(10 ** 6))
     executed = []
     broker.run(lambda: {"tick": next(tick)}, executed.append, steps, sleep=clock.sleep)
@@ -61,7 +61,7 @@ def test_lead_rule_requests_early_and_never_stalls():
     broker, srv, executed, clock = run(latency=0.25, latency_guess=0.25)
     assert broker.lead_steps == 3 + 1  # ceil(0.25 s * 10 Hz) + margin
     assert broker.stalls == 0
-    assert clock() == pytest.approx(0.25 + 19 / HZ)  # waited for the first chunk, then ran at the control rate
+    assert clock() == pytest.approx(0.25 + 19 / HZ)  # waited for the first chunk, then ran at control rate
     # First chunk requested at tick 0; the next when 4 actions are left, i.e. at tick 2.
     assert [r[1] for r in srv.requests[:2]] == [0, 2]
     # Chunk 1 arrives after 3 ticks (0.25 s): the 3 actions executed since its request are skipped.

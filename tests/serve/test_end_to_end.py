@@ -1,4 +1,4 @@
-"""cobot_magic end to end: synthetic LeRobot v3 dataset -> ``incom train`` 20 steps -> ``incom serve`` -> client."""
+"""cobot_magic end to end: synthetic LeRobot v3 data, ``incom train`` 20 steps, ``incom serve``, a client."""
 
 import json
 
@@ -30,15 +30,19 @@ def one_thread():
 @pytest.mark.parametrize("name", POLICIES)
 def test_cobot_magic_dataset_trains_20_steps_and_serves(tmp_path, name, one_thread):
     data, run = tmp_path / "data", tmp_path / "run"
-    write_synthetic_dataset(data, lengths=[10, 12], action_dim=16, proprio_dim=14, cameras=CAMS, image_size=56)
+    write_synthetic_dataset(data, lengths=[10, 12], action_dim=16, proprio_dim=14, cameras=CAMS,
+                            image_size=56)
     assert cli(["train", "--data", str(data), "--out", str(run), "--preset", "tiny", "--policy", name,
-                "--set", "layout=cobot_magic", "--set", "proprio_dim=14", "--set", f"cameras={json.dumps(CAMS)}",
-                *(["--set", "points.n_points=256", "--set", "vision.image_size=56"] if name == "incom" else []),
+                "--set", "layout=cobot_magic", "--set", "proprio_dim=14",
+                "--set", f"cameras={json.dumps(CAMS)}",
+                *(["--set", "points.n_points=256", "--set", "vision.image_size=56"] if name == "incom"
+                  else []),
                 "--steps", "20", "--batch-size", "2", "--num-workers", "0", "--save-every", "20",
                 "--warmup", "2", "--log-every", "10"]) == 0
     policy = Policy.load(resolve_policy_dir(run))
     ds = LeRobotDataset(data, history=policy.config.history, horizon=policy.config.horizon, cameras=CAMS)
-    np.testing.assert_allclose(policy.normalizer.stats()["proprio_mean"], ds.stats()["proprio_mean"], rtol=1e-5)
+    np.testing.assert_allclose(policy.normalizer.stats()["proprio_mean"], ds.stats()["proprio_mean"],
+                               rtol=1e-5)
 
     server = PolicyServer(policy)
     server.warmup(1)
@@ -52,6 +56,7 @@ def test_cobot_magic_dataset_trains_20_steps_and_serves(tmp_path, name, one_thre
     actions = reply["actions"]
     assert actions.shape == (policy.config.horizon, 16) and np.isfinite(actions).all()
     if name == "serve_test_linear":  # deterministic: must equal a direct call on the same history
-        batch = {k: item[k][None] for k in ("images", "proprio", "action_history", "history_mask", "point_cloud")}
+        batch = {k: item[k][None]
+                 for k in ("images", "proprio", "action_history", "history_mask", "point_cloud")}
         with torch.inference_mode():
             np.testing.assert_allclose(actions, policy.predict_action_chunk(batch)[0].numpy(), atol=1e-5)

@@ -115,7 +115,7 @@ def test_token_is_required_when_set_and_healthz_stays_open(policy, monkeypatch):
     with ServerThread(PolicyServer(policy), token="s3cret") as t:
         assert _status(t.port) == 401
         assert _status(t.port, additional_headers={"Authorization": "Bearer wrong"}) == 401
-        assert _status(t.port, additional_headers={"Authorization": "Api-Key s3cret"}) == 101  # openpi's api_key
+        assert _status(t.port, additional_headers={"Authorization": "Api-Key s3cret"}) == 101  # openpi form
         with PolicyClient("127.0.0.1", t.port, token="s3cret") as c:
             assert c.infer(make_obs())["actions"].shape == (4, 13)
         monkeypatch.setenv(TOKEN_ENV, "s3cret")

@@ -70,7 +70,8 @@ def test_bad_frames_get_named_errors_and_the_connection_survives(server, policy)
             reply = c.send_raw(frame)
             assert "error" in reply and needle in reply["error"], (needle, reply)
         # Same connection still serves, and no bad request leaked into its history.
-        np.testing.assert_allclose(c.infer(make_obs())["actions"], expected(policy, make_obs(), []), atol=1e-6)
+        np.testing.assert_allclose(c.infer(make_obs())["actions"], expected(policy, make_obs(), []),
+                                   atol=1e-6)
     with PolicyClient("127.0.0.1", server.port) as c2:
         assert c2.infer(make_obs())["actions"].shape == (4, 13)
 
@@ -132,7 +133,8 @@ def test_resolve_policy_dir_accepts_policy_dirs_and_rejects_others(tmp_path, pol
 def test_cli_serves_and_stops_cleanly_on_sigterm(tmp_path, policy):
     policy.save(tmp_path / "policy")
     here = Path(__file__).parent
-    code = (f"import sys; sys.path.insert(0, {str(here)!r}); import serve_stub_policy; from incom.cli import main; "
+    code = (f"import sys; sys.path.insert(0, {str(here)!r}); import serve_stub_policy; "
+            "from incom.cli import main; "
             f"sys.exit(main(['serve', '--run', {str(tmp_path)!r}, '--port', '0', '--device', 'cpu']))")
     proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, env=dict(os.environ, OMP_NUM_THREADS="1"))

@@ -1,4 +1,4 @@
-"""Checkpoint verification and fallback, the pickle-free trainer state, and cleaning what kills leave behind."""
+"""Checkpoint verification and fallback, the pickle-free trainer state, cleaning what kills leave behind."""
 
 import logging
 import random
@@ -88,7 +88,7 @@ class _Payload:
 
 
 def _make_legacy(ckpt: Path, state) -> None:
-    """Turn a checkpoint into the pre-manifest layout: no manifest, ``trainer_state.pt`` written by torch.save."""
+    """Turn a checkpoint into the pre-manifest layout: no manifest, ``trainer_state.pt`` from torch.save."""
     (ckpt / ck.MANIFEST_FILE).unlink()
     (ckpt / ck.STATE_FILE).unlink()
     torch.save(state, ckpt / ck.LEGACY_STATE_FILE)
@@ -120,7 +120,8 @@ def test_legacy_checkpoint_without_manifest_still_resumes(tmp_path, policy):
     assert ck.latest_checkpoint(run).name == "step_0000004"
 
 
-@pytest.mark.parametrize("name", ["policy/model.safetensors", "trainer_state.safetensors", "policy/config.json"])
+@pytest.mark.parametrize("name", ["policy/model.safetensors", "trainer_state.safetensors",
+                                  "policy/config.json"])
 @pytest.mark.parametrize("damage", ["flip", "truncate"])
 def test_corrupt_newest_falls_back_to_newest_intact(tmp_path, policy, caplog, name, damage):
     run = _run(tmp_path, policy)

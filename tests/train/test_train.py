@@ -101,11 +101,12 @@ def test_cli_train_then_eval_smoke(tmp_path, fakes):
     ckpt = ck.latest_checkpoint(run)
     assert ckpt.name == "step_0000020" and (ckpt / "policy" / "model.safetensors").is_file()
     assert json.loads((run / "train_config.json").read_text())["args"]["steps"] == 20
-    assert {"loss/total", "loss/flow", "loss/scale", "lr", "scale/w_S", "scale/w_M", "scale/w_D"} <= _tb_tags(run)
+    assert ({"loss/total", "loss/flow", "loss/scale", "lr", "scale/w_S", "scale/w_M", "scale/w_D"}
+            <= _tb_tags(run))
     assert cli_main(["eval", "--run", str(run), "--task", "fake_reach", "--episodes", "1", "--seeds", "0",
                      "--max-steps", "5"]) == 0
     result = json.loads((run / "eval" / "fake_reach.json").read_text())
-    assert result["episodes"][0]["steps"] == 5 and result["policy"] == "test_mlp"  # --max-steps: run to the end
+    assert result["episodes"][0]["steps"] == 5 and result["policy"] == "test_mlp"  # --max-steps: to the end
     table = (run / "eval" / "fake_reach.md").read_text()
     assert table.count("| fake_reach | test_mlp | success once |") == table.count("| success at end |") == 1
     with pytest.raises(ValueError, match="already has checkpoints"):
@@ -148,8 +149,8 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     # Slow steps leave time to kill between the step-8 checkpoint and the end.
     proc = _train(killed, data, "--set", "sleep_s=0.25", wait=False)
     deadline = time.time() + 300  # generous: interpreter start-up is slow on a loaded 2-core box
-    # Wait until `last` names step 8: its dir appears just before `last` is rewritten, and a kill in between is
-    # a (correct) resume from step 4, not the case this test checks.
+    # Wait until `last` names step 8: its dir appears just before `last` is rewritten, and a kill in between
+    # is a (correct) resume from step 4, not the case this test checks.
     while getattr(ck.latest_checkpoint(killed), "name", None) != "step_0000008":
         assert proc.poll() is None and time.time() < deadline, "run ended before the step-8 checkpoint"
         time.sleep(0.02)

@@ -64,7 +64,8 @@ class MLPPolicy(Policy):
         flow = ((pred - target) ** 2).mean()
         w_t = self.gate(s).softmax(-1)
         scale = -(w_t * w_t.clamp_min(1e-8).log()).sum(-1).mean()
-        return flow + 0.01 * scale, {"loss/flow": flow.detach(), "loss/scale": scale.detach(), "w_t": w_t.detach()}
+        return flow + 0.01 * scale, {"loss/flow": flow.detach(), "loss/scale": scale.detach(),
+                                     "w_t": w_t.detach()}
 
     def _predict_chunk(self, obs, generator=None):
         s, x = self._features(obs)
@@ -105,7 +106,8 @@ class _Concat(ConcatDataset):
         n = torch.tensor([len(d) for d in self.datasets], dtype=torch.float32)[:, None]
         means = torch.stack([p["proprio_mean"] for p in parts])
         mean = (n * means).sum(0) / n.sum()
-        var = (n * (torch.stack([p["proprio_std"] for p in parts]) ** 2 + (means - mean) ** 2)).sum(0) / n.sum()
+        var = ((n * (torch.stack([p["proprio_std"] for p in parts]) ** 2 + (means - mean) ** 2)).sum(0)
+               / n.sum())
         return {"action_low": torch.stack([p["action_low"] for p in parts]).min(0).values,
                 "action_high": torch.stack([p["action_high"] for p in parts]).max(0).values,
                 "proprio_mean": mean, "proprio_std": var.sqrt()}
@@ -132,7 +134,8 @@ class FakeEnv:
                  proprio_dim: int = 8):
         if task not in ("fake_reach", "fake_never", "fake_pass"):
             raise ValueError(f"unknown fake task {task!r}")
-        self.task, self.max_episode_steps, self.proprio_dim, self.n_points = task, max_episode_steps, proprio_dim, n_points
+        self.task, self.max_episode_steps = task, max_episode_steps
+        self.proprio_dim, self.n_points = proprio_dim, n_points
         self.rng = np.random.default_rng(seed)
 
     def _obs(self):

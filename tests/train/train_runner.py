@@ -1,4 +1,4 @@
-"""``python tests/train/train_runner.py train ...``: the incom CLI with the test fakes installed (for subprocesses)."""
+"""``python tests/train/train_runner.py train ...``: the incom CLI with the test fakes (for subprocesses)."""
 
 import sys
 from pathlib import Path

@@ -1,4 +1,5 @@
-"""``incom plot learning-curve`` on fake runs of real tiny InCoM checkpoints and a synthetic h5 held-out folder."""
+"""``incom plot learning-curve`` on fake runs of real tiny InCoM checkpoints and a synthetic h5 held-out
+folder."""
 
 import importlib.util
 import json
@@ -20,7 +21,8 @@ from incom.data import make_dataset
 from incom.policies.base import Policy, policy_class
 
 # The h5 writer lives in the data tests' conftest; load it under its own name (``conftest`` is ambiguous).
-_spec = importlib.util.spec_from_file_location("data_synth", Path(__file__).parents[1] / "data" / "conftest.py")
+_spec = importlib.util.spec_from_file_location("data_synth",
+                                               Path(__file__).parents[1] / "data" / "conftest.py")
 data_synth = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(data_synth)
 
@@ -29,7 +31,7 @@ STEPS, BATCH = (2, 5), 4
 
 @pytest.fixture(scope="module")
 def template(tmp_path_factory):
-    """A held-out folder and runs ``a``, ``b`` (batch 4) with checkpoints at steps 2 and 5 of different weights."""
+    """Held-out folder and runs ``a``, ``b`` (batch 4) with checkpoints at steps 2, 5 of different weights."""
     root = tmp_path_factory.mktemp("curve")
     heldout = root / "heldout"
     heldout.mkdir()

@@ -137,7 +137,8 @@ def test_attention_cli_from_run_and_h5(tmp_path, tiny_policy_dir):
     with h5py.File(h5, "w") as f:
         f[viz.H5_HEAD_RGB] = np.stack([demo_image(128)] * 2)
     out = tmp_path / "att.png"
-    assert cli.main(["plot", "attention", "--run", str(tiny_policy_dir), "--image", str(h5), "--out", str(out)]) == 0
+    assert cli.main(["plot", "attention", "--run", str(tiny_policy_dir), "--image", str(h5),
+                     "--out", str(out)]) == 0
     _png(out, min_side=300)
 
 

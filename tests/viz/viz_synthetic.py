@@ -13,7 +13,7 @@ import numpy as np
 
 
 def synthetic_episode(T: int = 120, approach: int = 50, seed: int = 0) -> dict:
-    """A Fetch episode: base drives for ``approach`` steps, then the arm reaches; weights shift from D to S."""
+    """A Fetch episode: base drives for ``approach`` steps, then the arm reaches; weights move from D to S."""
     rng = np.random.default_rng(seed)
     a = np.zeros((T, 13))
     a[:, 7] = 1.0  # gripper held open (an absolute target: must not count as arm motion)
@@ -34,8 +34,8 @@ def synthetic_eval(task: str = "pick", policy: str = "incom", rates=(0.6, 0.7, 0
             del e["scale_weights"]
     r = np.asarray(rates)
     return {"task": task, "policy": policy, "episodes_per_seed": episodes,
-            "seeds": {str(i): float(v) for i, v in enumerate(r)}, "mean": float(r.mean()), "std": float(r.std()),
-            "episodes": eps, "run": run or f"runs/{policy}_{task}"}
+            "seeds": {str(i): float(v) for i, v in enumerate(r)}, "mean": float(r.mean()),
+            "std": float(r.std()), "episodes": eps, "run": run or f"runs/{policy}_{task}"}
 
 
 def write_examples(out_dir: Path) -> None:

@@ -17,12 +17,12 @@ def _is_lerobot(path: Path) -> bool:
 
 
 def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> Dataset:
-    """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5 demos.
+    """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5s.
 
     Several LeRobot folders become a ``ConcatDataset`` of one reader each (the reader takes one root).
     History, horizon, cameras and the point count come from ``config.batch_spec()`` (``cloud_points``: the
-    policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword arguments go to the dataset
-    constructor.
+    policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword arguments go to the
+    dataset constructor.
     """
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
@@ -32,7 +32,8 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
               "n_points": spec.cloud_points, "seed": getattr(config, "seed", 0), **kwargs}
     lerobot = [p for p in paths if _is_lerobot(p)]
     if lerobot and len(lerobot) != len(paths):
-        raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos in one dataset")
+        raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos "
+                         "in one dataset")
     if lerobot:
         from incom.data.lerobot_v3 import LeRobotDataset  # another format's reader: import only when used
         parts = [LeRobotDataset(p, **kwargs) for p in paths]

@@ -3,17 +3,18 @@
 Layout read (LeRobot ``codebase_version`` v3.0)::
 
     meta/info.json                       fps, features, data_path, video_path templates
-    meta/episodes/chunk-*/file-*.parquet one row per episode: data/{chunk,file}_index, dataset_{from,to}_index,
+    meta/episodes/chunk-*/file-*.parquet one row per episode: data/{chunk,file}_index,
+                                         dataset_{from,to}_index,
                                          videos/<key>/{chunk_index, file_index, from_timestamp, to_timestamp}
     data/chunk-*/file-*.parquet          one row per frame: action, observation.state, timestamp, frame_index,
                                          episode_index, index, and any array features
     videos/<key>/chunk-*/file-*.mp4      several episodes per file, episode e starts at its from_timestamp
 
 Feature names used: ``action`` (A,), ``observation.state`` (S,), camera ``observation.images.<cam>`` (video or
-image); optional ``observation.depth.<cam>`` (video gray16 millimetres, or an array: float metres / integer mm),
+image); optional ``observation.depth.<cam>`` (video gray16 mm, or an array: float metres / integer mm),
 ``observation.intrinsics.<cam>`` (3, 3) and ``observation.cam_to_base.<cam>`` (4, 4, OpenCV camera -> base).
 With depth + intrinsics + cam_to_base for every camera the point cloud is fused from depth (``fuse_views``).
-Choice: these depth/camera names follow LeRobot's ``observation.images.<cam>`` naming; LeRobot has no standard.
+Choice: these depth/camera names follow LeRobot's ``observation.images.<cam>`` naming (it has no standard).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def _is_list(t: pa.DataType) -> bool:
 
 
 def column_array(table: pa.Table, key: str, shape: Sequence[int], where: str) -> np.ndarray:
-    """A (nested) list or scalar column -> (rows, *shape) numpy; ValueError naming file and field if it misfits."""
+    """A (nested) list or scalar column -> (rows, *shape) numpy; a misfit raises ValueError (file, field)."""
     if key not in table.column_names:
         raise ValueError(f"{where}: no column {key!r} (has {table.column_names})")
     arr = table.column(key).combine_chunks()
@@ -60,7 +61,8 @@ def column_array(table: pa.Table, key: str, shape: Sequence[int], where: str) ->
     values = arr.to_numpy(zero_copy_only=False)
     n, size = len(table), int(np.prod(shape))
     if values.size != n * size:
-        raise ValueError(f"{where}: column {key!r} holds {values.size} values for {n} rows of shape {list(shape)}")
+        raise ValueError(f"{where}: column {key!r} holds {values.size} values for {n} rows "
+                         f"of shape {list(shape)}")
     return values.reshape(n, *shape)
 
 
@@ -116,15 +118,17 @@ def read_episodes(root: Path, video_keys: Sequence[str]) -> list[dict]:
 
 
 class LeRobotDataset(Dataset):
-    """Every frame of every episode as one sample: obs at frame t, history actions t-H..t-1, targets t..t+Tp-1.
+    """Every frame of each episode as one sample: obs at frame t, history actions t-H..t-1, targets t..t+Tp-1.
 
-    Items match ``ManiSkillH5Dataset``: batch-schema tensors without batch dim plus ``episode_index``/``step``.
-    Video frames are found by timestamp (episode from_timestamp + frame timestamp) within ``0.25 / fps``.
-    Decoded episodes are cached (``cache_episodes`` per camera stream) since training revisits them.
+    Items match ``ManiSkillH5Dataset``: batch-schema tensors without batch dim plus
+    ``episode_index``/``step``. Video frames are found by timestamp (episode from_timestamp + frame timestamp)
+    within ``0.25 / fps``. Decoded episodes are cached (``cache_episodes`` per camera stream) since training
+    revisits them.
     """
 
     def __init__(self, root: str | Path, *, history: int = 8, horizon: int = 8, n_points: int = 1024,
-                 cameras: Sequence[str] | None = None, seed: int = 0, pad: str = "last", cache_episodes: int = 8):
+                 cameras: Sequence[str] | None = None, seed: int = 0, pad: str = "last",
+                 cache_episodes: int = 8):
         self.root = Path(root)
         self.info = _read_json(self.root / "meta" / "info.json")
         self.history, self.horizon, self.n_points, self.seed, self.pad = history, horizon, n_points, seed, pad
@@ -135,18 +139,21 @@ class LeRobotDataset(Dataset):
             raise ValueError(f"{self.root}/meta/info.json: missing or bad field {e}") from e
         for key in (ACTION, STATE):
             if key not in self.features:
-                raise ValueError(f"{self.root}/meta/info.json: no feature {key!r} (has {sorted(self.features)})")
+                raise ValueError(f"{self.root}/meta/info.json: no feature {key!r} "
+                                 f"(has {sorted(self.features)})")
         self.cameras = self._pick_cameras(cameras)
         self._visual = {k: f for k, f in self.features.items() if f.get("dtype") in VISUAL_DTYPES}
         video_keys = [k for k in self._visual if self._visual[k]["dtype"] == "video" and self._used(k)]
         if video_keys:  # a bad video_path fails here, not at the first sample
-            _template(self.info, "video_path", self.root, video_key=video_keys[0], chunk_index=0, file_index=0)
+            _template(self.info, "video_path", self.root, video_key=video_keys[0], chunk_index=0,
+                      file_index=0)
         self.episodes = read_episodes(self.root, video_keys)
         self._frames = self._load_tables()
         self.index = EpisodeIndex([len(ep[ACTION]) for ep in self._frames])
         self._cache: OrderedDict = OrderedDict()
         self.cache_episodes = cache_episodes
-        self.has_depth = all(f"{DEPTH_PREFIX}{c}" in self.features for c in self.cameras) and bool(self.cameras)
+        self.has_depth = (all(f"{DEPTH_PREFIX}{c}" in self.features for c in self.cameras)
+                          and bool(self.cameras))
         self.has_points = self.has_depth and all(
             f"{p}{c}" in self.features for c in self.cameras for p in (K_PREFIX, POSE_PREFIX))
 
@@ -230,14 +237,15 @@ class LeRobotDataset(Dataset):
 
     # ------------------------------------------------------------------ video
     def _video_frames(self, key: str, e: int) -> np.ndarray:
-        """All frames of episode ``e`` in video ``key``, in frame order, as uint8 (L, H, W, 3) or uint16 (L, H, W)."""
+        """All frames of episode ``e`` in video ``key`` in order: uint8 (L, H, W, 3) or uint16 (L, H, W)."""
         cache_key = (key, e)
         if cache_key in self._cache:
             self._cache.move_to_end(cache_key)
             return self._cache[cache_key]
         ep, frames = self.episodes[e], self._frames[e]
         path = _template(self.info, "video_path", self.root, video_key=key,
-                         chunk_index=ep[f"videos/{key}/chunk_index"], file_index=ep[f"videos/{key}/file_index"])
+                         chunk_index=ep[f"videos/{key}/chunk_index"],
+                         file_index=ep[f"videos/{key}/file_index"])
         wanted = ep[f"videos/{key}/from_timestamp"] + frames["timestamp"].astype(np.float64)
         depth = bool(self.features[key].get("info", {}).get("video.is_depth_map", False))
         decoded = decode_video(path, wanted, tolerance=0.25 / self.fps, gray16=depth,
@@ -276,13 +284,14 @@ class LeRobotDataset(Dataset):
         if self.has_depth:
             sample["depth"] = np.stack([self._depth(c, e, t) for c in self.cameras])
         if self.has_points:
-            sample["intrinsics"] = np.stack([frames[f"{K_PREFIX}{c}"][t] for c in self.cameras]).astype(np.float32)
+            sample["intrinsics"] = np.stack([frames[f"{K_PREFIX}{c}"][t] for c in self.cameras]
+                                            ).astype(np.float32)
             sample["cam_to_base"] = np.stack([frames[f"{POSE_PREFIX}{c}"][t] for c in self.cameras]
                                              ).astype(np.float32)
             sample.update({k: v.numpy() for k, v in fuse_views(
                 torch.from_numpy(sample["depth"]), torch.from_numpy(sample["intrinsics"]),
-                torch.from_numpy(sample["cam_to_base"]), self.n_points, rgb=torch.from_numpy(sample["images"]),
-                generator=self._generator(int(index))).items()})
+                torch.from_numpy(sample["cam_to_base"]), self.n_points,
+                rgb=torch.from_numpy(sample["images"]), generator=self._generator(int(index))).items()})
         L = len(frames[ACTION])
         lo, hi = window_bounds(t, L, self.history, self.horizon)
         sample.update(split_window(frames[ACTION][lo:hi], t, L, self.history, self.horizon, pad=self.pad))
@@ -326,7 +335,8 @@ def decode_video(path: Path, timestamps: np.ndarray, *, tolerance: float, gray16
     except av.error.FFmpegError as e:
         raise ValueError(f"{where}: cannot decode {path} ({e})") from e
     if not pts:
-        raise ValueError(f"{where}: no video frames in {path} between {timestamps[0]:.3f}s and {timestamps[-1]:.3f}s")
+        raise ValueError(f"{where}: no video frames in {path} "
+                         f"between {timestamps[0]:.3f}s and {timestamps[-1]:.3f}s")
     pts = np.asarray(pts)
     nearest = np.abs(pts[None, :] - timestamps[:, None]).argmin(1)
     err = np.abs(pts[nearest] - timestamps)

@@ -32,8 +32,9 @@ from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged
 from incom.data.stats import RunningStats, check_finite, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
 
-ROOT_STATE = "env_states/articulations/fetch"  # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
-# ManiSkill's ReplicaCAD scene builder (used by MS-HAB) sets Fetch's articulation root here; MS-HAB data omit env_states.
+# RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
+ROOT_STATE = "env_states/articulations/fetch"
+# ManiSkill's ReplicaCAD scene builder (used by MS-HAB) sets Fetch's root here; MS-HAB data omit env_states.
 REPLICACAD_FETCH_ROOT = (-1.0, 0.0, 0.02, 1.0, 0.0, 0.0, 0.0)
 MAX_OPEN_FILES = 128  # per process; least recently opened is closed first
 # h5py raises these for truncated/corrupt files and missing members.
@@ -48,13 +49,14 @@ class _Episode:
 
 
 def find_h5_files(paths: Sequence[str | Path]) -> list[Path]:
-    """Expand files and folders (searched recursively, hidden names skipped) into a sorted list of ``.h5`` files."""
+    """Files and folders (searched recursively, hidden names skipped) -> a sorted list of ``.h5`` files."""
     if isinstance(paths, (str, Path)):
         paths = [paths]
     files: list[Path] = []
     for p in map(Path, paths):
-        if p.is_dir():  # hidden names are skipped: incom collect writes ".tmp_*" files until they are complete
-            found = sorted(f for f in p.rglob("*.h5") if not any(s.startswith(".") for s in f.relative_to(p).parts))
+        if p.is_dir():  # hidden names are skipped: incom collect writes ".tmp_*" files until they're complete
+            found = sorted(f for f in p.rglob("*.h5")
+                           if not any(s.startswith(".") for s in f.relative_to(p).parts))
             if not found:
                 raise ValueError(_no_h5_message(p))
             files += found
@@ -144,33 +146,37 @@ class ManiSkillH5Dataset(Dataset):
     """Samples (episode e, step t): observation t, history actions t-H..t-1, target actions t..t+Tp-1.
 
     History before the episode start is zero with ``history_mask`` False; targets past the end repeat the last
-    action (``pad="last"``) with ``action_mask`` False. Episodes shorter than ``min_episode_length`` actions raise
-    (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index comes from
-    group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe workers).
-    The robot root pose (for cam_to_base) comes from the recorded env_states, else ``default_root_pose`` ((7,)
-    p+wxyz), else REPLICACAD_FETCH_ROOT for MS-HAB env ids (``*Subtask*``, ``SequentialTask``), else identity.
-    ``success_only`` keeps episodes whose sidecar ``success`` (else last h5 ``success`` value) is true.
-    Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each process's cache of decoded
-    gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a block serves its neighbours).
-    The 2 GiB default holds ~80 decoded 128² two-camera demos: random sampling then inflates each chunk once
-    (``benchmarks/cache_speed.py`` on 30 demos: 2.4 ms/sample warm vs 31 ms with 256 MB, 19 ms with no cache).
-    ``sample_cache_mb`` bounds each process's cache of finished samples (decoded, fused into a point cloud): a
-    sample is a pure function of its index, so later epochs skip decoding and fusion; 0 turns it off.
+    action (``pad="last"``) with ``action_mask`` False. Episodes shorter than ``min_episode_length`` actions
+    raise (default 1: shorter-than-window episodes are padded, since the masks make that exact). The index
+    comes from group shapes and the JSON sidecar only; h5 handles are opened lazily per process (fork-safe
+    workers). The robot root pose (for cam_to_base) comes from the recorded env_states, else
+    ``default_root_pose`` ((7,) p+wxyz), else REPLICACAD_FETCH_ROOT for MS-HAB env ids (``*Subtask*``,
+    ``SequentialTask``), else identity. ``success_only`` keeps episodes whose sidecar ``success`` (else last
+    h5 ``success`` value) is true. Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each
+    process's cache of decoded gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a
+    block serves its neighbours). The 2 GiB default holds ~80 decoded 128² two-camera demos: random sampling
+    then inflates each chunk once (``benchmarks/cache_speed.py`` on 30 demos: 2.4 ms/sample warm vs 31 ms with
+    256 MB, 19 ms with no cache). ``sample_cache_mb`` bounds each process's cache of finished samples
+    (decoded, fused into a point cloud): a sample is a pure function of its index, so later epochs skip
+    decoding and fusion; 0 turns it off.
     """
 
-    def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8, n_points: int = 1024,
-                 cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0, min_episode_length: int = 1,
+    def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8,
+                 n_points: int = 1024, cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0,
+                 min_episode_length: int = 1,
                  success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
                  sample_cache_mb: float = 1024, default_root_pose: Sequence[float] | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
-            raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; got {history}, {horizon}, {n_points}")
+            raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; "
+                             f"got {history}, {horizon}, {n_points}")
         if pad not in PAD_MODES:
             raise ValueError(f"pad must be one of {PAD_MODES}, got {pad!r}")
         self.files = find_h5_files(paths)
         self.history, self.horizon, self.n_points = history, horizon, n_points
         self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
         self.min_episode_length, self.success_only = max(1, min_episode_length), success_only
-        self.default_root_pose = None if default_root_pose is None else np.asarray(default_root_pose, np.float64)
+        self.default_root_pose = (None if default_root_pose is None
+                                  else np.asarray(default_root_pose, np.float64))
         self.episodes: list[_Episode] = []
         self._file_roots: list[np.ndarray | None] = []  # root pose per file when env_states lack it
         self._layout: dict | None = None  # per-step shapes every episode must share
@@ -199,12 +205,14 @@ class ManiSkillH5Dataset(Dataset):
             if sidecar is not None:
                 missing = sorted(set(sidecar) - set(keys))
                 if missing:
-                    raise ValueError(f"{path}: sidecar lists episodes missing from the h5 file: {missing[:5]}")
+                    raise ValueError(f"{path}: sidecar lists episodes missing from the h5 file: "
+                                     f"{missing[:5]}")
             for key in keys:
                 try:
                     length = self._scan_episode(h5[key], f"{path} {key}", (sidecar or {}).get(key))
                 except _H5_ERRORS as e:
-                    raise ValueError(f"{path} {key}: unreadable episode, corrupt or truncated file ({e})") from e
+                    raise ValueError(f"{path} {key}: unreadable episode, corrupt or truncated file "
+                                     f"({e})") from e
                 if length is not None:
                     self.episodes.append(_Episode(file_idx, key, length))
 
@@ -215,8 +223,8 @@ class ManiSkillH5Dataset(Dataset):
             raise ValueError(f"{where}: actions has shape {actions.shape}, expected (T, A)")
         T = actions.shape[0]
         if meta is not None and "elapsed_steps" in meta and int(meta["elapsed_steps"]) != T:
-            raise ValueError(f"{where}: {T} actions but the sidecar says elapsed_steps={meta['elapsed_steps']} "
-                             "(truncated file?)")
+            raise ValueError(f"{where}: {T} actions but the sidecar says "
+                             f"elapsed_steps={meta['elapsed_steps']} (truncated file?)")
         if T < self.min_episode_length:
             raise ValueError(f"{where}: episode has {T} actions, shorter than min_episode_length="
                              f"{self.min_episode_length}")
@@ -234,23 +242,27 @@ class ManiSkillH5Dataset(Dataset):
         layout["extra"] = tuple(_extra_paths(extra if isinstance(extra, h5py.Group) else None))
         for cam in self.cameras:
             for name, tail in ((f"sensor_data/{cam}/rgb", (3,)), (f"sensor_data/{cam}/depth", (1,)),
-                               (f"sensor_param/{cam}/intrinsic_cv", None), (f"sensor_param/{cam}/extrinsic_cv", None)):
+                               (f"sensor_param/{cam}/intrinsic_cv", None),
+                               (f"sensor_param/{cam}/extrinsic_cv", None)):
                 d = obs.get(name)
                 if not isinstance(d, h5py.Dataset):
                     present = sorted(obs["sensor_data"].keys()) if "sensor_data" in obs else []
                     raise ValueError(f"{where}: missing obs/{name} (cameras present: {present})")  # noqa: TRY004
                 if tail is not None and (d.ndim != 4 or d.shape[-1:] != tail):
-                    raise ValueError(f"{where}: obs/{name} has shape {d.shape}, expected (T+1, H, W, {tail[0]})")
+                    raise ValueError(f"{where}: obs/{name} has shape {d.shape}, "
+                                     f"expected (T+1, H, W, {tail[0]})")
                 steps[name] = d.shape[0]
                 layout[name] = d.shape[1:]
-        for name, n in list(steps.items()) + [(f"extra/{p}", obs["extra"][p].shape[0]) for p, _ in layout["extra"]]:
+        extra = [(f"extra/{p}", obs["extra"][p].shape[0]) for p, _ in layout["extra"]]
+        for name, n in list(steps.items()) + extra:
             if n != T + 1:
                 raise ValueError(f"{where}: obs/{name} has {n} steps but there are {T} actions "
                                  f"(expected {T + 1} observations)")
         root = g.get(ROOT_STATE)
-        if root is not None and (not isinstance(root, h5py.Dataset) or root.ndim != 2 or root.shape[0] != T + 1
-                                 or root.shape[1] < 7):
-            raise ValueError(f"{where}: {ROOT_STATE} has shape {getattr(root, 'shape', None)}, expected ({T + 1}, >=7)")
+        if root is not None and (not isinstance(root, h5py.Dataset) or root.ndim != 2
+                                 or root.shape[0] != T + 1 or root.shape[1] < 7):
+            raise ValueError(f"{where}: {ROOT_STATE} has shape {getattr(root, 'shape', None)}, "
+                             f"expected ({T + 1}, >=7)")
         self._check_layout(layout, where)
         if self.success_only and not self._succeeded(g, meta, where):
             return None
@@ -296,7 +308,7 @@ class ManiSkillH5Dataset(Dataset):
     def _file(self, file_idx: int) -> h5py.File:
         self._process_state()
         if file_idx not in self._handles:
-            if len(self._handles) >= MAX_OPEN_FILES:  # one file per episode (incom collect) can exceed fd limits
+            if len(self._handles) >= MAX_OPEN_FILES:  # a file per episode (incom collect) can pass fd limits
                 self._close(next(iter(self._handles)))
             path = self.files[file_idx]
             try:  # HDF5's own chunk cache is off: _BlockCache caches decoded rows across all episodes
@@ -351,10 +363,10 @@ class ManiSkillH5Dataset(Dataset):
         self._process_state()
         index = int(index)
         if index in self._samples:
-            return dict(self._samples[index])  # a new dict: callers may add keys; tensors are never written to
+            return dict(self._samples[index])  # new dict: callers may add keys; tensors are never written to
         out = self._load(index)
         size = sum(v.numel() * v.element_size() for v in out.values())
-        if self._sample_bytes + size <= self.sample_cache_mb * 2**20:  # full: later samples are loaded every time
+        if self._sample_bytes + size <= self.sample_cache_mb * 2**20:  # full: later samples load every time
             self._samples[index], self._sample_bytes = out, self._sample_bytes + size
         return dict(out)
 

@@ -14,13 +14,14 @@ import torch
 
 from incom.geometry import camera_to_base, fuse_views
 
-# MS-HAB / ManiSkill ``extra`` keys that are object or goal state (paper App. Observation Space: no target pose,
-# no grasp indicator). Matched exactly; PRIVILEGED_EXTRA_TOKENS catches the other tasks' variants by substring.
+# MS-HAB / ManiSkill ``extra`` keys that are object or goal state (App. Observation Space: no target pose,
+# no grasp indicator). Matched exactly; PRIVILEGED_EXTRA_TOKENS catches other tasks' variants by substring.
 PRIVILEGED_EXTRA_KEYS = frozenset({
     "obj_pose_wrt_base", "goal_pos_wrt_base", "is_grasped",  # MS-HAB pick/place/open/close
     "obj_pose", "goal_pos", "goal_pose", "tcp_to_obj_pos", "obj_to_goal_pos", "tcp_to_goal_pos",  # ManiSkill
 })
-PRIVILEGED_EXTRA_TOKENS = ("obj", "goal", "target", "grasp", "handle", "cube", "peg", "drawer", "door", "marker")
+PRIVILEGED_EXTRA_TOKENS = ("obj", "goal", "target", "grasp", "handle", "cube", "peg", "drawer", "door",
+                           "marker")
 
 DEFAULT_CAMERAS = ("fetch_head", "fetch_hand")
 
@@ -49,7 +50,7 @@ def _get(d: Mapping, key: str, where: str) -> Any:
 
 
 def flatten_extra(extra: Mapping, prefix: str = "") -> list[tuple[str, np.ndarray]]:
-    """Non-privileged ``extra`` values as (name, flat float32 array), in sorted key order (nested dicts too)."""
+    """Non-privileged ``extra`` values as (name, flat float32 array), sorted by key (nested dicts too)."""
     out = []
     for key in sorted(extra):
         name = f"{prefix}{key}"
@@ -75,12 +76,12 @@ def depth_to_metres(depth: np.ndarray) -> np.ndarray:
 
 def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator | None = None,
                 cameras: tuple[str, ...] = DEFAULT_CAMERAS, root_pose: Any = None) -> dict[str, np.ndarray]:
-    """One ManiSkill3 ``rgb+depth`` step (numpy or torch, optional leading batch dim 1) -> schema fields (numpy).
+    """A ManiSkill3 ``rgb+depth`` step (numpy or torch, optional leading batch dim 1) -> numpy schema fields.
 
-    ``root_pose`` is the robot articulation root's world pose (``robot.pose``; (7,) p+wxyz or (4, 4)); None means
-    identity, i.e. qpos[:3] is the base's world pose (our scenes; ManiSkill's tabletop/ReplicaCAD scenes move the root).
-    Returns images (V,3,H,W) uint8, depth (V,H,W) metres, intrinsics (V,3,3), cam_to_base (V,4,4),
-    point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` and proprio (S,) =
+    ``root_pose`` is the robot articulation root's world pose (``robot.pose``; (7,) p+wxyz or (4, 4)); None
+    means identity, i.e. qpos[:3] is the base's world pose (our scenes; ManiSkill's tabletop/ReplicaCAD scenes
+    move the root). Returns images (V,3,H,W) uint8, depth (V,H,W) metres, intrinsics (V,3,3), cam_to_base
+    (V,4,4), point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` and proprio (S,) =
     concat(qpos, qvel, non-privileged extra values in sorted key order).
     """
     agent = _get(raw, "agent", "")
@@ -98,12 +99,14 @@ def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator |
         depth = _np(_get(data, "depth", f"sensor_data/{cam}/"), 3, f"sensor_data/{cam}/depth")
         images.append(np.ascontiguousarray(rgb[..., :3].transpose(2, 0, 1)).astype(np.uint8))
         depths.append(depth_to_metres(depth[..., 0]))
-        Ks.append(_np(_get(param, "intrinsic_cv", f"sensor_param/{cam}/"), 2, f"sensor_param/{cam}/intrinsic_cv"))
+        Ks.append(_np(_get(param, "intrinsic_cv", f"sensor_param/{cam}/"), 2,
+                      f"sensor_param/{cam}/intrinsic_cv"))
         ext = _np(_get(param, "extrinsic_cv", f"sensor_param/{cam}/"), 2, f"sensor_param/{cam}/extrinsic_cv")
         poses.append(camera_to_base(ext.astype(np.float64), qpos, root_pose))
     shapes = {im.shape for im in images}
     if len(shapes) > 1:
-        raise ValueError(f"cameras {cameras} have different image shapes {sorted(shapes)}; fusion needs one size")
+        raise ValueError(f"cameras {cameras} have different image shapes {sorted(shapes)}; "
+                         "fusion needs one size")
     out = {
         "images": np.stack(images),
         "depth": np.stack(depths).astype(np.float32),

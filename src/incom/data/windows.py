@@ -47,8 +47,9 @@ def split_window(chunk: np.ndarray, t: int, length: int, history: int, horizon: 
                  pad: str = "last") -> dict[str, np.ndarray]:
     """Rows ``window_bounds(t, ...)`` of the actions -> history (H, A) + mask and target (Tp, A) + mask.
 
-    History before the episode start is zero with mask False; targets past the end repeat the last action
-    (pad="last", Diffusion-Policy style, keeps the absolute gripper command) or are zero (pad="zero"), mask False.
+    History before the episode start is zero with mask False; targets past the end repeat the last
+    action (pad="last", Diffusion-Policy style, keeps the absolute gripper command) or are zero
+    (pad="zero"), mask False.
     """
     if pad not in PAD_MODES:
         raise ValueError(f"pad must be one of {PAD_MODES}, got {pad!r}")

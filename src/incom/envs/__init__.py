@@ -1,14 +1,15 @@
 """Simulated environments. Importing this package must not start a renderer.
 
-``make("pick")`` builds the embedded HAB-lite Fetch task (ManiSkill3 on CPU); ``make("mshab:tidy_house/pick")``
-builds MS-HAB's own env when the ``mshab`` package and its assets are installed. Both go through
-:class:`incom.envs.wrapper.IncomEnv`.
+``make("pick")`` builds the embedded HAB-lite Fetch task (ManiSkill3 on CPU);
+``make("mshab:tidy_house/pick")`` builds MS-HAB's own env when the ``mshab`` package and its assets are
+installed. Both go through :class:`incom.envs.wrapper.IncomEnv`.
 """
 
 from __future__ import annotations
 
 TASKS = ("pick", "place", "open", "close")
-GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0", "close": "HabLiteClose-v0"}
+GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0",
+           "close": "HabLiteClose-v0"}
 MAX_EPISODE_STEPS = 200
 
 
@@ -24,7 +25,7 @@ def resolve_task(task: str) -> str:
 
 
 def make_raw(task: str, *, render: bool = True, **kw):
-    """The ManiSkill gym env behind ``make`` (what ``RecordEpisode`` wraps): Fetch, pd_joint_delta_pos, CPU."""
+    """The ManiSkill gym env behind ``make`` (``RecordEpisode`` wraps it): Fetch, pd_joint_delta_pos, CPU."""
     import gymnasium as gym
 
     from incom.envs import scene  # noqa: F401  (registers the HabLite gym ids)
@@ -41,8 +42,8 @@ def make(task: str, *, seed: int | None = None, n_points: int = 1024, render: bo
          camera_size: int | None = None, **kw):
     """An :class:`IncomEnv` for a lite task ("pick", "HabLitePick-v0", ...) or ``"mshab:<task>/<subtask>"``.
 
-    ``camera_size``: render every camera at S x S (ManiSkill's ``sensor_configs``) instead of its default size,
-    e.g. the size a policy reads, so nothing is rendered bigger only to be resized."""
+    ``camera_size``: render every camera at S x S (ManiSkill's ``sensor_configs``) instead of its default
+    size, e.g. the size a policy reads, so nothing is rendered bigger only to be resized."""
     from incom.envs.wrapper import IncomEnv
 
     if camera_size is not None:

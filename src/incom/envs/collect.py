@@ -1,13 +1,13 @@
-"""``incom collect``: scripted-expert demos on the HAB-lite suite, written by ManiSkill's own ``RecordEpisode``.
+"""``incom collect``: scripted-expert demos on the HAB-lite suite, written by ManiSkill's ``RecordEpisode``.
 
 Layout: one ``<GymId>_seed<S>.h5`` + ``.json`` per kept episode (trajectory ``traj_0``, MS-HAB/ManiSkill keys,
 gzip images, int16 depth), so an interrupted run never leaves a half-written file: each episode is written
 under a temporary name and renamed when complete. ``.collect_progress.json`` records every attempted seed
 (kept or not); a rerun with the same arguments skips those seeds, so nothing is duplicated or lost.
-Seeds are tried in order from ``--seed``; the kept demos are the first N successful seeds, whatever ``--workers``.
-``--perturb S`` collects DART-style demos (``incom.envs.perturb``): executed actions carry base-velocity bursts, the
-recorded ``actions`` are the expert's, ``executed_actions`` what ran; the perturbation is stored in the h5 attrs
-and the progress file.
+Seeds are tried in order from ``--seed``; the kept demos are the first N successful seeds, whatever
+``--workers``. ``--perturb S`` collects DART-style demos (``incom.envs.perturb``): executed actions carry
+base-velocity bursts, the recorded ``actions`` are the expert's, ``executed_actions`` what ran; the
+perturbation is stored in the h5 attrs and the progress file.
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ def episode_name(gym_id: str, seed: int) -> str:
     return f"{gym_id}_seed{seed:06d}"
 
 
-def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool, perturb: BaseBursts | None = None) -> bool:
+def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
+                perturb: BaseBursts | None = None) -> bool:
     """Roll the expert out once on the raw ManiSkill env; write the episode if kept; return success."""
     import h5py
     import numpy as np
@@ -79,9 +80,11 @@ def _load_progress(out: Path, gym_id: str, perturb: dict | None) -> dict[int, bo
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: corrupt progress file ({e}); delete it to restart the collection") from None
+        raise ValueError(f"{path}: corrupt progress file ({e}); "
+                         "delete it to restart the collection") from None
     if data.get("env_id") not in (None, gym_id):
-        raise ValueError(f"{path}: folder holds a {data['env_id']} collection, not {gym_id}; use another --out")
+        raise ValueError(f"{path}: folder holds a {data['env_id']} collection, not {gym_id}; "
+                         "use another --out")
     if data.get("perturbation") != perturb:
         raise ValueError(f"{path}: folder was collected with perturbation {data.get('perturbation')}, "
                          f"now {perturb}; use another --out")
@@ -101,7 +104,8 @@ _WORKER = {}
 def _worker_init(task: str, out: str, keep_all: bool, perturb: BaseBursts | None):
     from incom.envs import GYM_IDS, make_raw
 
-    _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all, perturb=perturb)
+    _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all,
+                   perturb=perturb)
 
 
 def _worker_run(seed: int) -> tuple[int, bool]:
@@ -122,9 +126,10 @@ def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> b
 
 
 def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
-                  keep_all: bool = False, env=None, max_attempts: int | None = None, perturb: float = 0.0) -> dict:
-    """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env (1 worker).
-    ``perturb`` > 0: DART-style base bursts of that std (``incom.envs.perturb.BaseBursts``)."""
+                  keep_all: bool = False, env=None, max_attempts: int | None = None,
+                  perturb: float = 0.0) -> dict:
+    """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env
+    (1 worker). ``perturb`` > 0: DART-style base bursts of that std (``incom.envs.perturb.BaseBursts``)."""
     from incom.envs import GYM_IDS, make_raw, resolve_task
 
     task = resolve_task(task)

@@ -1,8 +1,8 @@
 """Scripted experts for the HAB-lite tasks: privileged state in, the policy's 13-D normalised action out.
 
-Each expert drives the base to a pre-manipulation pose with a P-controller on the virtual base joints, then moves
-the arm along IK waypoints (SAPIEN's pinocchio model) and emits ``pd_joint_delta_pos`` actions in [-1, 1]
-(arm/body: +-1 = +-0.1 rad per step; gripper absolute; base +-1 m/s, +-pi rad/s).
+Each expert drives the base to a pre-manipulation pose with a P-controller on the virtual base joints, then
+moves the arm along IK waypoints (SAPIEN's pinocchio model) and emits ``pd_joint_delta_pos`` actions in
+[-1, 1] (arm/body: +-1 = +-0.1 rad per step; gripper absolute; base +-1 m/s, +-pi rad/s).
 """
 
 from __future__ import annotations
@@ -18,8 +18,8 @@ OPEN, CLOSE = 1.0, -1.0
 # Continuous (unlimited) arm joints, which IK may return wrapped by 2 pi: upperarm, forearm and wrist roll.
 CONTINUOUS = (2, 4, 6)
 READY_ARM = np.array([0.0, 0.0, 0.0, 1.2, 0.0, 0.4, 0.0])  # elbow bent, gripper forward: an IK seed
-IK_SEEDS = [np.array([p, l, r, 1.5, 0.0, w, 0.0]) for p in (0.8, 0.3) for l in (-0.3, 0.4) for r in (-1.0, 1.0)
-            for w in (1.0, -0.5)]
+IK_SEEDS = [np.array([p, l, r, 1.5, 0.0, w, 0.0]) for p in (0.8, 0.3) for l in (-0.3, 0.4)
+            for r in (-1.0, 1.0) for w in (1.0, -0.5)]
 
 
 def wrap(a: float) -> float:
@@ -120,8 +120,8 @@ class Expert:
         return self.base_goal is not None and np.linalg.norm(self.base_goal[:2] - self.qpos()[:2]) < r
 
     def recoverable(self) -> bool:
-        """Whether a base perturbation would be corrected in time: the base is P-controlled towards a goal more
-        than 10 cm away (not pushing with a fixed command, not in the slow last stretch of an arrival)."""
+        """Whether a base perturbation would be corrected in time: the base is P-controlled towards a goal
+        over 10 cm away (not pushing with a fixed command, not in the slow last stretch of an arrival)."""
         return self.base_cmd is None and self.base_goal is not None and not self.base_near(0.1)
 
     def action(self) -> np.ndarray:

@@ -42,7 +42,7 @@ def rearrange_dir() -> Path:
 
 
 def make_mshab(spec: str, *, render: bool = True, **kw):
-    """(raw MS-HAB gym env, horizon). Raises RuntimeError saying what to install when mshab or assets are missing."""
+    """(raw MS-HAB gym env, horizon); a RuntimeError says what to install when mshab or assets are missing."""
     task, subtask, split = parse_spec(spec)
     if importlib.util.find_spec("mshab") is None:
         raise RuntimeError(INSTALL_HELP)

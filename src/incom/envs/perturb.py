@@ -1,12 +1,13 @@
 """DART-style perturbed demos (Laskey et al. 2017, "DART: Noise Injection for Robust Imitation Learning").
 
-While collecting, the env executes the expert's action plus occasional *bursts* of a constant base-velocity offset;
-the demo records the expert's own (clean) action for the state it is in. The demos then show how to recover from
-the drift a learned policy makes, which plain demos never visit (behaviour cloning's compounding error).
-Bursts on the base only: joint noise on the arm would keep the scripted expert's 0.02 rad arrival test from ever
-passing; and only while the expert can still correct in time (``Expert.recoverable``): with a 200-step limit and
-~150-step demos, bursts during the drawer push or the last centimetres of an arrival turned half the demos into
-time-outs (3 of 6 kept in a first try). A constant offset over a burst is used because white noise averages out.
+While collecting, the env executes the expert's action plus occasional *bursts* of a constant base-velocity
+offset; the demo records the expert's own (clean) action for the state it is in. The demos then show how to
+recover from the drift a learned policy makes, which plain demos never visit (behaviour cloning's compounding
+error). Bursts on the base only: joint noise on the arm would keep the scripted expert's 0.02 rad arrival test
+from ever passing; and only while the expert can still correct in time (``Expert.recoverable``): with a
+200-step limit and ~150-step demos, bursts during the drawer push or the last centimetres of an arrival turned
+half the demos into time-outs (3 of 6 kept in a first try). A constant offset over a burst is used because
+white noise averages out.
 """
 
 from __future__ import annotations
@@ -26,7 +27,8 @@ class BaseBursts:
 
     def __post_init__(self):
         if not (self.scale >= 0 and 0 <= self.rate <= 1 and self.length >= 1):
-            raise ValueError(f"perturbation needs scale >= 0, 0 <= rate <= 1, length >= 1; got {asdict(self)}")
+            raise ValueError(f"perturbation needs scale >= 0, 0 <= rate <= 1, length >= 1; "
+                             f"got {asdict(self)}")
         self.reset(0)
 
     def reset(self, seed: int) -> None:

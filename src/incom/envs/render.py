@@ -1,11 +1,11 @@
-"""The one Vulkan check: SAPIEN renders (even on CPU, via Mesa's lavapipe) only with a supported Vulkan device."""
+"""The one Vulkan check: SAPIEN renders (even on CPU, via Mesa's lavapipe) only with a supported device."""
 
 from __future__ import annotations
 
 import functools
 
-VULKAN_HELP = ("no Vulkan device: install Mesa >= 25 lavapipe (Debian 12: apt-get install -t bookworm-backports "
-               "mesa-vulkan-drivers), see scripts/setup.sh")
+VULKAN_HELP = ("no Vulkan device: install Mesa >= 25 lavapipe "
+               "(Debian 12: apt-get install -t bookworm-backports mesa-vulkan-drivers), see scripts/setup.sh")
 
 
 @functools.cache

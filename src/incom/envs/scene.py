@@ -2,8 +2,8 @@
 
 World layout (metres): a table centred at the origin (top at ``TABLE_Z``), a counter with one prismatic drawer
 at ``CABINET_XY`` whose front faces -x, the Fetch robot spawned 1-2 m from the task's target on the -x side.
-Success checks follow MS-HAB's ``SequentialTaskEnv`` (grasp + lifted + ee at rest + static for pick, goal distance
-0.15 m + released + ee at rest + static for place, open/close as a fraction of the drawer's range).
+Success checks follow MS-HAB's ``SequentialTaskEnv`` (grasp + lifted + ee at rest + static for pick, goal
+distance 0.15 m + released + ee at rest + static for place, open/close as a fraction of the drawer's range).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ class HabLiteEnv(BaseEnv):
     subtask = "pick"
 
     def __init__(self, *args, robot_uids="fetch", **kwargs):
-        # Objects get a new size and colour every episode, which needs a rebuild (cheap here: primitives only).
+        # Objects get a new size and colour every episode, so a rebuild each time (cheap: primitives only).
         kwargs.setdefault("reconfiguration_freq", 1)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
@@ -100,7 +100,8 @@ class HabLiteEnv(BaseEnv):
     def _box(self, name, half, colour, p, static=False):
         b = self.scene.create_actor_builder()
         b.add_box_collision(half_size=half)
-        b.add_box_visual(half_size=half, material=sapien.render.RenderMaterial(base_color=list(colour)[:3] + [1]))
+        b.add_box_visual(half_size=half,
+                         material=sapien.render.RenderMaterial(base_color=list(colour)[:3] + [1]))
         b.initial_pose = sapien.Pose(p=p)
         return b.build_static(name=name) if static else b.build(name=name)
 
@@ -199,7 +200,8 @@ class HabLiteEnv(BaseEnv):
         # Distractor and goal on the other half of the table so the expert's path stays clear.
         side = -np.sign(obj_xy[1]) if abs(obj_xy[1]) > 1e-3 else 1.0
         self.distractor.set_pose(Pose.create_from_pq(
-            [rng.uniform(0.1, 0.2), side * rng.uniform(0.25, 0.35), TABLE_Z + 0.045], yaw_quat(rng.uniform(-1, 1))))
+            [rng.uniform(0.1, 0.2), side * rng.uniform(0.25, 0.35), TABLE_Z + 0.045],
+            yaw_quat(rng.uniform(-1, 1))))
         goal_xy = np.array([rng.uniform(-0.15, 0.0), obj_xy[1] + side * rng.uniform(0.12, 0.22)])
         self.goal_xyz = np.array([*goal_xy, TABLE_Z + 0.0025])
         shown = self.subtask == "place"
@@ -311,7 +313,8 @@ class HabLitePickEnv(HabLiteEnv):
 
 @register_env("HabLitePlace-v0", max_episode_steps=200)
 class HabLitePlaceEnv(HabLiteEnv):
-    """Start holding the object at rest; release it within 0.15 m of the red goal disc (MS-HAB PlaceSubtaskTrain)."""
+    """Start holding the object at rest; release it within 0.15 m of the red goal disc
+    (MS-HAB PlaceSubtaskTrain)."""
 
     subtask = "place"
 

@@ -15,7 +15,7 @@ def _to_numpy(x):
 
 
 class IncomEnv:
-    """Gymnasium-like wrapper shared by the lite tasks and MS-HAB: same observation processing as the datasets.
+    """Gymnasium-like wrapper shared by the lite tasks and MS-HAB, with the datasets' observation processing.
 
     With ``render=False`` (state-only, for expert measurements) ``obs`` holds only ``proprio``.
     Point subsampling uses a torch generator re-seeded from the episode seed at every reset (determinism).
@@ -68,8 +68,8 @@ class IncomEnv:
         return obs, self._info(info)
 
     def step(self, action, observe: bool = True):
-        """``observe=False``: physics and task state only, no camera rendering or point fusion (the control ticks
-        between re-plans, whose observation nobody reads); ``obs`` is then None and ``reward`` 0."""
+        """``observe=False``: physics and task state only, no camera rendering or point fusion (the control
+        ticks between re-plans, whose observation nobody reads); ``obs`` is then None and ``reward`` 0."""
         a = np.asarray(action, dtype=np.float32)
         if a.shape != (ACTION_DIM,):
             raise ValueError(f"action has shape {a.shape}, expected ({ACTION_DIM},) Fetch pd_joint_delta_pos")
@@ -84,11 +84,12 @@ class IncomEnv:
 
     def observe(self) -> dict[str, np.ndarray]:
         """The observation of the current state (what the last step would have returned): renders the cameras
-        on demand, for callers that step blind and look only when a policy asks (``examples/sim_robot_loop.py``)."""
+        on demand, for callers that step blind and look only when a policy asks
+        (``examples/sim_robot_loop.py``)."""
         return self.convert(self.unwrapped.get_obs())
 
     def _step_blind(self, a: np.ndarray):
-        # ManiSkill's BaseEnv.step without get_obs/get_reward: the same control and simulation steps, then info.
+        # ManiSkill's BaseEnv.step without get_obs/get_reward: the same control and physics steps, then info.
         u = self.unwrapped
         u._step_action(a)
         u._elapsed_steps += 1
@@ -98,7 +99,8 @@ class IncomEnv:
     @staticmethod
     def _info(info: dict) -> dict:
         """Scalars out of ManiSkill's batch-of-one tensors; ``success`` always present as a bool."""
-        out = {k: (_to_numpy(v).reshape(-1)[0].item() if isinstance(v, torch.Tensor) and v.numel() == 1 else v)
+        out = {k: (_to_numpy(v).reshape(-1)[0].item() if isinstance(v, torch.Tensor) and v.numel() == 1
+                   else v)
                for k, v in info.items()}
         out["success"] = bool(out.get("success", False))
         return out

@@ -1,8 +1,8 @@
 """DARM: Dual-stream Affinity Refinement Module (paper §3.3).
 
-Per pyramid level, 3D voxel tokens (queries) attend to 2D patch tokens (keys) through an attention map fused by
-``f_refine`` from a geometric affinity (positional encodings) and a semantic affinity (features); a Sinkhorn prior
-built from the geometric affinity regularises the semantic one: L_align = KL(P_sem || sg(T*)).
+Per pyramid level, 3D voxel tokens (queries) attend to 2D patch tokens (keys) through an attention map fused
+by ``f_refine`` from a geometric affinity (positional encodings) and a semantic affinity (features); a
+Sinkhorn prior built from the geometric affinity regularises the semantic one: L_align = KL(P_sem || sg(T*)).
 """
 
 from __future__ import annotations
@@ -47,8 +47,9 @@ class DARMLevel(nn.Module):
         self.q_geo, self.k_geo = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.q_sem, self.k_sem = nn.Linear(dim, dim), nn.Linear(dim, dim)
         self.value, self.out = nn.Linear(dim, dim), nn.Linear(dim, dim)
-        # 1x1 kernels: voxel order carries no neighbourhood, so f_refine mixes the two affinities per pair only.
-        self.f_refine = nn.Sequential(nn.Conv2d(2, cfg.refine_hidden, 1), nn.GELU(), nn.Conv2d(cfg.refine_hidden, 1, 1))
+        # 1x1 kernels: voxel order carries no neighbourhood, so f_refine mixes the two affinities per pair.
+        self.f_refine = nn.Sequential(nn.Conv2d(2, cfg.refine_hidden, 1), nn.GELU(),
+                                      nn.Conv2d(cfg.refine_hidden, 1, 1))
         self.norm1, self.norm2 = nn.LayerNorm(dim), nn.LayerNorm(dim)
         self.ffn = nn.Sequential(nn.Linear(dim, 4 * dim), nn.GELU(), nn.Linear(4 * dim, dim))
         self.scale = 1 / math.sqrt(dim)
@@ -59,8 +60,8 @@ class DARMLevel(nn.Module):
         return a_geo, a_sem
 
     def refine(self, a_geo: torch.Tensor, a_sem: torch.Tensor) -> torch.Tensor:
-        """``f_refine`` on (B, Nq, Nk) pairs with the pair channels last: two small matrix products, not 1x1 convs
-        over (B, 2, Nq, Nk) images (the same weights and result, several times cheaper on CPU)."""
+        """``f_refine`` on (B, Nq, Nk) pairs with the pair channels last: two small matrix products, not 1x1
+        convs over (B, 2, Nq, Nk) images (the same weights and result, several times cheaper on CPU)."""
         c1, c2 = self.f_refine[0], self.f_refine[2]
         h = F.linear(torch.stack([a_geo, a_sem], dim=-1), c1.weight.flatten(1), c1.bias)
         return F.linear(self.f_refine[1](h), c2.weight.flatten(1), c2.bias).squeeze(-1)
@@ -98,7 +99,7 @@ class DARM(nn.Module):
         """``with_losses=False`` (inference) skips L_align's Sinkhorn prior, which only training reads."""
         fused, attns, losses, pe = [], [], [], {}
         for level, pts, patches in zip(self.levels, pts_levels, patch_levels):
-            if id(patches.pos) not in pe:  # the levels usually share one patch-position tensor: encode it once
+            if id(patches.pos) not in pe:  # levels usually share one patch-position tensor: encode it once
                 pe[id(patches.pos)] = self.pos_encoder(patches.pos)
             f, a, loss = level(pts, self.pos_encoder(pts.pos), patches, pe[id(patches.pos)], with_losses)
             fused.append(f)

@@ -1,15 +1,16 @@
-"""DCFM: Decoupled Coordinated Flow Matching decoder (paper §3.4, App. Fig. "Comparison of the Action Decoders").
+"""DCFM: Decoupled Coordinated Flow Matching decoder (§3.4, App. Fig. "Comparison of the Action Decoders").
 
-Two parallel transformer branches (base, arm), each with a learnable ``TrendToken``. Every block: self-attention in
-the branch, cross-attention to the conditioning c, then each branch's tokens cross-attend to the other branch's
-Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for the ablations:
-``shared`` (one decoder, one head), ``sequential`` (base first, arm conditioned on base's output),
+Two parallel transformer branches (base, arm), each with a learnable ``TrendToken``. Every block:
+self-attention in the branch, cross-attention to the conditioning c, then each branch's tokens cross-attend to
+the other branch's Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for the
+ablations: ``shared`` (one decoder, one head), ``sequential`` (base first, arm conditioned on base's output),
 ``unidirectional`` (exchange base -> arm only); ``stop_gradient`` and ``trend_token`` switches.
-``global_cond``: a (B, D) vector (InCoM passes the proprio embedding) is added to the flow-time embedding of every
-token, as diffusion_policy's global_cond; the paper only says "conditioned on c", we also keep it as a token of c.
-``adaln``: every block's self-attention, cross-attention and FFN are modulated by flow time + the global vector
-(DiT's adaLN-Zero: shift, scale and a zero-initialised gate per sub-layer), a path that does not compete with the
-perception tokens for cross-attention weight.
+``global_cond``: a (B, D) vector (InCoM passes the proprio embedding) is added to the flow-time embedding of
+every token, as diffusion_policy's global_cond; the paper only says "conditioned on c", we also keep it as
+a token of c.
+``adaln``: every block's self-attention, cross-attention and FFN are modulated by flow time + the global
+vector (DiT's adaLN-Zero: shift, scale and a zero-initialised gate per sub-layer), a path that does not
+compete with the perception tokens for cross-attention weight.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ MODES = ("dcfm", "shared", "sequential", "unidirectional")
 
 
 class TrendToken(nn.Module):
-    """A learnable token prepended to a branch's action tokens; self-attention lets it aggregate the motion trend."""
+    """A learned token before a branch's action tokens; self-attention lets it aggregate the motion trend."""
 
     def __init__(self, dim: int):
         super().__init__()
@@ -48,7 +49,7 @@ def project_kv(mha: nn.MultiheadAttention, x: torch.Tensor):
 
 
 def attend(mha: nn.MultiheadAttention, x, kv, key_mask=None) -> torch.Tensor:
-    """``mha(x, ctx, ctx)`` from precomputed (k, v), with nn.MultiheadAttention's weights (same state dict)."""
+    """``mha(x, ctx, ctx)`` from precomputed (k, v) with nn.MultiheadAttention's weights (same state dict)."""
     D, h = mha.embed_dim, mha.num_heads
     q = _heads(F.linear(x, mha.in_proj_weight[:D], mha.in_proj_bias[:D]), h)
     mask = None if key_mask is None else key_mask[:, None, None, :]
@@ -66,7 +67,7 @@ def project_kv_blocks(attns: list[nn.MultiheadAttention], x: torch.Tensor) -> li
 
 
 class Modulation:
-    """adaLN shift/scale/gate triples for (self-attention, cross-attention, FFN); identity when ``ada`` is None."""
+    """adaLN shift/scale/gate triples for (self-attn, cross-attn, FFN); identity when ``ada`` is None."""
 
     def __init__(self, ada: nn.Module | None, cvec: torch.Tensor | None):
         self.parts = ada(cvec)[:, None].chunk(9, dim=-1) if ada is not None else None
@@ -81,7 +82,7 @@ class Modulation:
 
 
 class BranchBlock(nn.Module):
-    """Pre-norm block; ``exchange`` is the inter-branch cross-attention (absent where nothing is exchanged)."""
+    """Pre-norm block; ``exchange`` is the inter-branch cross-attention (absent if nothing is exchanged)."""
 
     def __init__(self, dim: int, heads: int, exchange: bool, adaln: bool = False):
         super().__init__()
@@ -116,8 +117,8 @@ class BranchBlock(nn.Module):
 
 
 class Branch(nn.Module):
-    def __init__(self, in_dim: int, dim: int, heads: int, blocks: int, horizon: int, trend: bool, exchange: bool,
-                 adaln: bool = False):
+    def __init__(self, in_dim: int, dim: int, heads: int, blocks: int, horizon: int, trend: bool,
+                 exchange: bool, adaln: bool = False):
         super().__init__()
         self.embed = nn.Linear(in_dim, dim)
         self.pos = nn.Parameter(torch.randn(1, horizon, dim) * 0.02)
@@ -146,36 +147,40 @@ class DCFMDecoder(nn.Module):
     """Velocity network v_theta(a_t, t, c) -> (B, Tp, A), base and arm dims placed by the action layout."""
 
     def __init__(self, layout: ActionLayout, horizon: int, dim: int = 256, heads: int = 8, blocks: int = 4,
-                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True, global_cond: bool = False,
-                 adaln: bool = False):
+                 mode: str = "dcfm", stop_gradient: bool = True, trend_token: bool = True,
+                 global_cond: bool = False, adaln: bool = False):
         super().__init__()
         if mode not in MODES:
             raise ValueError(f"decoder mode must be one of {MODES}, got {mode!r}")
-        self.layout, self.mode, self.stop_gradient, self.dim, self.adaln = layout, mode, stop_gradient, dim, adaln
+        self.layout, self.mode, self.stop_gradient = layout, mode, stop_gradient
+        self.dim, self.adaln = dim, adaln
         self.time_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim))
         wants_glob = global_cond or adaln
-        self.global_mlp = nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim)) if wants_glob else None
+        self.global_mlp = (nn.Sequential(nn.Linear(dim, dim), nn.SiLU(), nn.Linear(dim, dim)) if wants_glob
+                           else None)
         if mode == "shared":
-            self.shared = Branch(layout.dim, dim, heads, blocks, horizon, trend=False, exchange=False, adaln=adaln)
+            self.shared = Branch(layout.dim, dim, heads, blocks, horizon, trend=False, exchange=False,
+                                 adaln=adaln)
             return
         exchange = mode in ("dcfm", "unidirectional")
-        self.base = Branch(len(layout.base), dim, heads, blocks, horizon, trend_token, exchange and mode == "dcfm",
-                           adaln)
+        self.base = Branch(len(layout.base), dim, heads, blocks, horizon, trend_token,
+                           exchange and mode == "dcfm", adaln)
         self.arm = Branch(len(layout.arm), dim, heads, blocks, horizon, trend_token, exchange, adaln)
 
     def branches(self) -> list[Branch]:
         return [self.shared] if self.mode == "shared" else [self.base, self.arm]
 
     def prepare(self, cond: torch.Tensor, cond_mask: torch.Tensor, repeats: int = 1) -> dict:
-        """Per-block keys/values of the conditioning, computed once per chunk (the sampler) or once per encoded
-        observation and shared by ``repeats`` consecutive flow samples of it (training)."""
+        """Per-block keys/values of the conditioning, computed once per chunk (the sampler) or once per
+        encoded observation and shared by ``repeats`` consecutive flow samples of it (training)."""
         rep = (lambda x: x.repeat_interleave(repeats, dim=0)) if repeats > 1 else (lambda x: x)
-        kv = {id(b): [tuple(map(rep, kv)) for kv in project_kv_blocks([blk.cross_attn for blk in b.blocks], cond)]
+        kv = {id(b): [tuple(map(rep, kv))
+                      for kv in project_kv_blocks([blk.cross_attn for blk in b.blocks], cond)]
               for b in self.branches()}
         return {"cond": rep(cond), "mask": rep(cond_mask), "kv": kv}
 
     def euler_plan(self, ctx: dict, steps: int, glob: torch.Tensor | None):
-        """All K Euler steps' velocity calls as one batched plan (``dcfm_plan``), or None where it does not apply."""
+        """The K Euler steps' velocity calls as one batched plan (``dcfm_plan``), None where inapplicable."""
         return euler_plan(self, ctx, steps, glob)
 
     def forward(self, a_t, t, cond, cond_mask, ctx: dict | None = None, glob: torch.Tensor | None = None):
@@ -183,11 +188,12 @@ class DCFMDecoder(nn.Module):
         temb = self.time_mlp(time_embedding(t, self.dim))
         if (glob is None) != (self.global_mlp is None):
             raise ValueError("DCFMDecoder: pass glob exactly when built with global_cond=True or adaln=True "
-                             f"(global_cond/adaln={self.global_mlp is not None}, glob given={glob is not None})")
+                             f"(global_cond/adaln={self.global_mlp is not None}, "
+                             f"glob given={glob is not None})")
         if glob is not None:
             temb = temb + self.global_mlp(glob)
         cvec = temb if self.adaln else None
-        temb = temb.new_zeros(temb.shape) if self.adaln else temb  # adaLN: time reaches the blocks, not the tokens
+        temb = temb.new_zeros(temb.shape) if self.adaln else temb  # adaLN: time feeds the blocks, not tokens
         if self.mode == "shared":
             x = self.shared.start(a_t, temb)
             for blk, kv in zip(self.shared.blocks, ctx["kv"][id(self.shared)]):
@@ -211,7 +217,7 @@ class DCFMDecoder(nn.Module):
             mb, ma = bb.modulation(cvec), ab.modulation(cvec)
             xb, xa = bb.attend(xb, kb, mask, mb), ab.attend(xa, ka, mask, ma)
             from_base, from_arm = self.base.summary(xb), self.arm.summary(xa)
-            if self.stop_gradient:  # forward information only: no gradient from one branch's loss into the other
+            if self.stop_gradient:  # forward info only: no gradient from one branch's loss into the other
                 from_base, from_arm = from_base.detach(), from_arm.detach()
             new_xa = ab.exchange(xa, from_base)
             new_xb = bb.exchange(xb, from_arm) if self.mode == "dcfm" else xb

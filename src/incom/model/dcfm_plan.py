@@ -1,12 +1,12 @@
 """DCFM's Euler fast path: the velocity network of a whole chunk in fewer, larger ops (inference only).
 
 Exact rewrites of ``DCFMDecoder.forward`` (equal up to float rounding; tested against it):
-- the base and arm branches have the same shapes, so each block runs both as one batched product (their weights
-  are stacked once and cached until a parameter changes);
-- the flow times are fixed by the step count, so the time MLP, the global MLP and every block's adaLN modulation
-  for all K steps come from one product per chunk;
-- the exchange attends to a single key (the other branch's Trend Token), whose softmax weight is exactly 1, so its
-  output is the value projection: the query side is never computed.
+- the base and arm branches have the same shapes, so each block runs both as one batched product (their
+  weights are stacked once and cached until a parameter changes);
+- the flow times are fixed by the step count, so the time MLP, the global MLP and every block's adaLN
+  modulation for all K steps come from one product per chunk;
+- the exchange attends to a single key (the other branch's Trend Token), whose softmax weight is exactly 1, so
+  its output is the value projection: the query side is never computed.
 Only mode ``dcfm`` with Trend Tokens takes this path; other decoders keep the generic per-step call.
 """
 
@@ -20,7 +20,8 @@ from incom.model.flow import time_embedding
 
 def _linear(mods: list) -> tuple[torch.Tensor, torch.Tensor]:
     """Stacked (2, in, out) weights and (2, 1, out) biases of two ``nn.Linear``s, laid out for ``baddbmm``."""
-    return torch.stack([m.weight.t() for m in mods]).contiguous(), torch.stack([m.bias for m in mods])[:, None]
+    return (torch.stack([m.weight.t() for m in mods]).contiguous(),
+            torch.stack([m.bias for m in mods])[:, None])
 
 
 def _in_proj(attns: list, part: slice) -> tuple[torch.Tensor, torch.Tensor]:
@@ -30,7 +31,8 @@ def _in_proj(attns: list, part: slice) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _norm(mods: list) -> tuple[torch.Tensor, torch.Tensor]:
-    return torch.stack([m.weight for m in mods])[:, None, None], torch.stack([m.bias for m in mods])[:, None, None]
+    return (torch.stack([m.weight for m in mods])[:, None, None],
+            torch.stack([m.bias for m in mods])[:, None, None])
 
 
 def _stack_block(bb, ab, D: int) -> dict:
@@ -38,7 +40,8 @@ def _stack_block(bb, ab, D: int) -> dict:
     return {
         "n_self": _norm([b.n_self for b in pair]), "qkv": _in_proj([b.self_attn for b in pair], slice(None)),
         "o_self": _linear([b.self_attn.out_proj for b in pair]),
-        "n_cross": _norm([b.n_cross for b in pair]), "q_cross": _in_proj([b.cross_attn for b in pair], slice(D)),
+        "n_cross": _norm([b.n_cross for b in pair]),
+        "q_cross": _in_proj([b.cross_attn for b in pair], slice(D)),
         "o_cross": _linear([b.cross_attn.out_proj for b in pair]),
         "n_kv": _norm([b.n_kv for b in pair]), "v_x": _in_proj([b.x_attn for b in pair], slice(2 * D, None)),
         "o_x": _linear([b.x_attn.out_proj for b in pair]),
@@ -58,7 +61,7 @@ def _stack(dec) -> dict:
 
 
 def stacked_weights(dec) -> dict:
-    """``_stack(dec)``, recomputed only when a parameter was replaced or modified in place (optimiser, load)."""
+    """``_stack(dec)``, recomputed only when a parameter is replaced or changed in place (optimiser, load)."""
     key = tuple((p.data_ptr(), p._version) for p in dec.parameters())
     cached = getattr(dec, "_plan_cache", None)
     if cached is None or cached[0] != key:
@@ -90,21 +93,23 @@ def _merge(x: torch.Tensor, S: int) -> torch.Tensor:
 
 
 class EulerPlan:
-    """``plan(i, a_t)`` = ``dec(a_t, t_i, cond, cond_mask, glob=glob)`` for the K fixed Euler times t_i = i / K."""
+    """``plan(i, a_t)`` = ``dec(a_t, t_i, cond, cond_mask, glob=glob)``, K fixed Euler times t_i = i / K."""
 
     def __init__(self, dec, ctx: dict, steps: int, glob: torch.Tensor | None):
         self.dec, self.w, self.h = dec, stacked_weights(dec), dec.base.blocks[0].self_attn.num_heads
         dt = 1.0 / steps
-        t = torch.tensor([i * dt for i in range(steps)], device=ctx["cond"].device)  # the sampler's exact floats
+        t = torch.tensor([i * dt for i in range(steps)], device=ctx["cond"].device)  # sampler's exact floats
         temb = dec.time_mlp(time_embedding(t, dec.dim))[:, None]  # (K, 1, D)
-        cvec = temb + dec.global_mlp(glob)[None] if glob is not None else temb.expand(-1, ctx["cond"].shape[0], -1)
+        cvec = (temb + dec.global_mlp(glob)[None] if glob is not None
+                else temb.expand(-1, ctx["cond"].shape[0], -1))
         self.tok = None if dec.adaln else cvec  # without adaLN, flow time (+ global) is added to the tokens
         self.mods = self._modulations(cvec, len(self.w["blocks"])) if dec.adaln else None
         self.kv = [tuple(torch.cat(pair) for pair in zip(kb, ka))
                    for kb, ka in zip(ctx["kv"][id(dec.base)], ctx["kv"][id(dec.arm)])]
         mask = ctx["mask"][:, None, None, :]
         # sdpa turns a bool mask into this additive one at every call; once per chunk is enough.
-        self.mask = torch.zeros(mask.shape, device=mask.device).masked_fill(~mask, float("-inf")).repeat(2, 1, 1, 1)
+        self.mask = (torch.zeros(mask.shape, device=mask.device).masked_fill(~mask, float("-inf"))
+                     .repeat(2, 1, 1, 1))
         dev = ctx["cond"].device
         self.idx = [torch.tensor(i, device=dev) for i in (dec.layout.base, dec.layout.arm)]
 

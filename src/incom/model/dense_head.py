@@ -26,7 +26,8 @@ class DenseHead(nn.Module):
         self.norm = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, layout.dim)
 
-    def predict(self, cond: torch.Tensor, cond_mask: torch.Tensor, glob: torch.Tensor | None = None) -> torch.Tensor:
+    def predict(self, cond: torch.Tensor, cond_mask: torch.Tensor,
+                glob: torch.Tensor | None = None) -> torch.Tensor:
         if (glob is None) != (self.global_in is None):
             raise ValueError("DenseHead: pass glob exactly when built with global_cond=True")
         x = self.queries.expand(cond.shape[0], -1, -1)

@@ -38,22 +38,23 @@ def time_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
 
 
 class FlowHead(nn.Module):
-    """Wraps a network ``net(a_t, t, cond, cond_mask)`` (velocity or clean chunk): loss and K-step Euler sampling.
+    """Wraps a net ``net(a_t, t, cond, cond_mask)`` (velocity or clean chunk): loss and K-step Euler sampling.
 
     ``glob`` (B, D), when given, is passed to the net as ``glob=`` (DCFM's global conditioning vector).
-    ``prediction``: what the net outputs. ``velocity`` (paper Eq. 7): v, trained against u = a1 - a0. ``sample``:
-    the clean chunk a1 (x-prediction), trained by MSE to a1; the sampler turns it into v = (a1_hat - a_t) / (1 - t).
-    Same path and sampler, the loss re-weighted by (1 - t)^2: the mean is learnt at regression speed.
+    ``prediction``: what the net outputs. ``velocity`` (paper Eq. 7): v, trained against u = a1 - a0.
+    ``sample``: the clean chunk a1 (x-prediction), trained by MSE to a1; the sampler turns it into
+    v = (a1_hat - a_t) / (1 - t). Same path and sampler, the loss re-weighted by (1 - t)^2: the mean is learnt
+    at regression speed.
 
     ``samples``: (t, noise) draws per encoded observation in training; they share the conditioning (and DCFM's
     keys/values), so the encoder's cost is paid once for several flow-loss terms.
 
-    ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate from
-    the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
+    ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate
+    from the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
     """
 
-    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10, temperature: float = 1.0,
-                 prediction: str = "velocity", samples: int = 1):
+    def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10,
+                 temperature: float = 1.0, prediction: str = "velocity", samples: int = 1):
         super().__init__()
         if temperature < 0:
             raise ValueError(f"flow temperature must be >= 0, got {temperature}")
@@ -61,7 +62,8 @@ class FlowHead(nn.Module):
             raise ValueError(f"flow samples per observation must be >= 1, got {samples}")
         if prediction not in PREDICTIONS:
             raise ValueError(f"flow prediction must be one of {PREDICTIONS}, got {prediction!r}")
-        self.net, self.layout, self.horizon, self.steps, self.temperature = net, layout, horizon, steps, temperature
+        self.net, self.layout, self.horizon = net, layout, horizon
+        self.steps, self.temperature = steps, temperature
         self.prediction, self.samples = prediction, samples
 
     def loss(self, cond, cond_mask, actions, action_mask=None, generator=None, glob=None):
@@ -77,13 +79,14 @@ class FlowHead(nn.Module):
         t = torch.rand(B, generator=generator, device=actions.device)
         a_t, u = flow_path(a0, actions, t)
         out = self.net(a_t, t, cond, cond_mask, **kw)
-        loss, parts = branch_mse(out, u if self.prediction == "velocity" else actions, self.layout, action_mask)
+        loss, parts = branch_mse(out, u if self.prediction == "velocity" else actions, self.layout,
+                                 action_mask)
         return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
 
     @torch.no_grad()
     def sample(self, cond, cond_mask, generator=None, noise=None, glob=None):
-        """Euler from a0 ~ N(0, temperature² I) at t=0 to t=1 (``noise`` is used as given); the conditioning is
-        computed once by the caller."""
+        """Euler from a0 ~ N(0, temperature² I) at t=0 to t=1 (``noise`` is used as given); the conditioning
+        is computed once by the caller."""
         B = cond.shape[0]
         a = noise if noise is not None else self.temperature * torch.randn(
             B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
@@ -94,12 +97,12 @@ class FlowHead(nn.Module):
         dt = 1.0 / self.steps
         for i in range(self.steps):
             out = step(i, a)
-            v = out if self.prediction == "velocity" else (out - a) / (1 - i * dt)  # t < 1 at every Euler step
+            v = out if self.prediction == "velocity" else (out - a) / (1 - i * dt)  # t < 1 at each Euler step
             a = a + dt * v
         return a
 
     def _velocity_net(self, cond, cond_mask, glob):
-        """``step(i, a_t)`` = the net at Euler time i / K: the net's own plan for a whole chunk when it has one."""
+        """``step(i, a_t)`` = the net at Euler time i / K: the net's own whole-chunk plan when it has one."""
         kw = glob_kwargs(glob)
         if hasattr(self.net, "prepare"):
             kw["ctx"] = self.net.prepare(cond, cond_mask)

@@ -1,7 +1,8 @@
 """IDPPM: Intent-Driven Pyramid Perception Module (paper §3.2, Eqs. 1–4).
 
 HistoryTransformer(a_{t-H:t-1}, v_global) -> intent h_t; ScaleGater phi(h_t) -> w_t = softmax over (S, M, D);
-a kinematic target w* from the action history supervises w_t: L_scale = KL(w_t || w*) + lambda_ent * sum w log w.
+a kinematic target w* from the action history supervises w_t:
+L_scale = KL(w_t || w*) + lambda_ent * sum w log w.
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ LEVELS = ("S", "M", "D")
 
 
 class HistoryTransformer(nn.Module):
-    """[intent token, v_global token, H action tokens] -> 2-layer transformer -> h_t (output at the intent token)."""
+    """[intent, v_global, H action tokens] -> 2-layer transformer -> h_t (output at the intent token)."""
 
     def __init__(self, action_dim: int, vis_dim: int, dim: int = 256, layers: int = 2, heads: int = 4,
                  history: int = 8):
@@ -25,7 +26,8 @@ class HistoryTransformer(nn.Module):
         self.vis_in = nn.Linear(vis_dim, dim)
         self.intent = nn.Parameter(torch.zeros(1, 1, dim))
         self.pos = nn.Parameter(torch.randn(1, history + 2, dim) * 0.02)
-        layer = nn.TransformerEncoderLayer(dim, heads, 4 * dim, dropout=0.0, batch_first=True, norm_first=True)
+        layer = nn.TransformerEncoderLayer(dim, heads, 4 * dim, dropout=0.0, batch_first=True,
+                                           norm_first=True)
         self.encoder = nn.TransformerEncoder(layer, layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(dim)
 
@@ -53,8 +55,8 @@ def kinematic_activity(action_history: torch.Tensor, history_mask: torch.Tensor,
     """(I_base, I_arm) per sample, Eq. 2: mean L2 norm of the per-step increments over the valid history.
 
     ``action_history`` is in robot units (not normalised: min/max scaling moves 0 away from 0). Increment dims
-    use the action itself, the layout's absolute dims a_t - a_{t-1}; a part with absolute dims counts a step only
-    when its predecessor is valid too.
+    use the action itself, the layout's absolute dims a_t - a_{t-1}; a part with absolute dims counts a step
+    only when its predecessor is valid too.
     """
     absolute = torch.zeros(layout.dim, dtype=torch.bool, device=action_history.device)
     absolute[list(layout.absolute)] = True

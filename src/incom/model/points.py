@@ -1,7 +1,7 @@
 """The 3-level sparse 3D point encoder (paper §3.2, "Hierarchical Feature Pyramid", MinkowskiEngine-style).
 
-Level 0 (shallow, S) = finest voxels, level 1 (mid, M) = stride 2, level 2 (deep, D) = stride 4; each level comes
-out as a padded :class:`TokenSet` with voxel-centre positions in metres.
+Level 0 (shallow, S) = finest voxels, level 1 (mid, M) = stride 2, level 2 (deep, D) = stride 4; each level
+comes out as a padded :class:`TokenSet` with voxel-centre positions in metres.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ def morton_keys(coords: torch.Tensor) -> torch.Tensor:
 
 
 class SparseNormAct(nn.Module):
-    """LayerNorm on each voxel's features + GELU (per-site, so results do not depend on the batch's makeup)."""
+    """LayerNorm on each voxel's features + GELU (per site: results do not depend on the batch's makeup)."""
 
     def __init__(self, ch: int):
         super().__init__()
@@ -63,12 +63,13 @@ class SparsePointEncoder(nn.Module):
     Input features per point: rgb (or a constant 1 when ``use_rgb`` is False) + xyz offset inside its voxel
     in [-0.5, 0.5), mean-pooled per voxel. Stem = 3³ submanifold conv + residual block (level 0); then twice:
     norm/GELU + 2³ stride-2 conv + residual block. Each level: Linear + LayerNorm to ``out_dim``.
-    Token cap: a sample with more than ``max_tokens`` voxels at a level keeps an evenly spaced subset along the
-    Z-order (Morton) curve of its voxels, a deterministic, spatially spread, O(L log L) stand-in for farthest-point.
+    Token cap: a sample with more than ``max_tokens`` voxels at a level keeps an evenly spaced subset along
+    the Z-order (Morton) curve of its voxels, a deterministic, spatially spread, O(L log L) stand-in for
+    farthest-point sampling.
     """
 
-    def __init__(self, out_dim: int = 256, channels: tuple[int, int, int] = (32, 64, 128), voxel_size: float = 0.05,
-                 use_rgb: bool = True, max_tokens: int | None = 512):
+    def __init__(self, out_dim: int = 256, channels: tuple[int, int, int] = (32, 64, 128),
+                 voxel_size: float = 0.05, use_rgb: bool = True, max_tokens: int | None = 512):
         super().__init__()
         if len(channels) != 3:
             raise ValueError(f"channels must have 3 entries (one per level), got {channels}")
@@ -76,12 +77,14 @@ class SparsePointEncoder(nn.Module):
             raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
         if max_tokens is not None and max_tokens < 1:
             raise ValueError(f"max_tokens must be >= 1 or None, got {max_tokens}")
-        self.out_dim, self.voxel_size, self.use_rgb, self.max_tokens = out_dim, voxel_size, use_rgb, max_tokens
+        self.out_dim, self.voxel_size = out_dim, voxel_size
+        self.use_rgb, self.max_tokens = use_rgb, max_tokens
         c0, c1, c2 = channels
         self.stem = nn.ModuleList([SubmanifoldConv3d(3 + 3 if use_rgb else 1 + 3, c0), SparseResBlock(c0)])
         self.down1 = nn.ModuleList([SparseNormAct(c0), SparseConv3d(c0, c1), SparseResBlock(c1)])
         self.down2 = nn.ModuleList([SparseNormAct(c1), SparseConv3d(c1, c2), SparseResBlock(c2)])
-        self.proj = nn.ModuleList([nn.Sequential(nn.Linear(c, out_dim), nn.LayerNorm(out_dim)) for c in channels])
+        self.proj = nn.ModuleList([nn.Sequential(nn.Linear(c, out_dim), nn.LayerNorm(out_dim))
+                                   for c in channels])
 
     def _check(self, point_cloud: torch.Tensor, point_rgb: torch.Tensor | None,
                point_mask: torch.Tensor | None) -> torch.Tensor:
@@ -91,7 +94,8 @@ class SparsePointEncoder(nn.Module):
         if point_mask is None:
             point_mask = torch.ones(B, N, dtype=torch.bool, device=point_cloud.device)
         if point_mask.shape != (B, N) or point_mask.dtype != torch.bool:
-            raise ValueError(f"point_mask must be ({B}, {N}) bool, got {tuple(point_mask.shape)} {point_mask.dtype}")
+            raise ValueError(f"point_mask must be ({B}, {N}) bool, "
+                             f"got {tuple(point_mask.shape)} {point_mask.dtype}")
         if self.use_rgb:
             if point_rgb is None:
                 raise ValueError("point_rgb is None but SparsePointEncoder was built with use_rgb=True")
@@ -117,7 +121,7 @@ class SparsePointEncoder(nn.Module):
         return [self._tokens(x, proj) for x, proj in zip(levels, self.proj)]
 
     def _tokens(self, x: SparseTensor, proj: nn.Module) -> TokenSet:
-        """Pad one level into (B, L, out_dim), capping each sample at ``max_tokens`` (Morton-ordered subset)."""
+        """Pad one level to (B, L, out_dim), capping each sample at ``max_tokens`` (Morton-ordered subset)."""
         B = x.batch_size
         order = torch.argsort(morton_keys(x.coords))
         counts = torch.bincount(x.coords[:, 0], minlength=B)

@@ -1,4 +1,4 @@
-"""Q-Former fusion (DSPv2-style): learnable queries attend to 3D voxel and 2D patch tokens with 3D positions added.
+"""Q-Former fusion (DSPv2-style): learned queries attend to 3D voxel and 2D patch tokens, 3D positions added.
 
 The ``fusion=qformer`` ablation (paper Table 3 "w/o DARM") and the DSPv2 baseline use it in DARM's place.
 """
@@ -43,5 +43,6 @@ class QFormerFusion(nn.Module):
             mask = torch.cat([pts.mask, patches.mask], dim=1)
             q = level(memory, mask)
             B, L = q.shape[:2]
-            fused.append(TokenSet(q, q.new_zeros(B, L, 3), torch.ones(B, L, dtype=torch.bool, device=q.device)))
+            fused.append(TokenSet(q, q.new_zeros(B, L, 3),
+                                  torch.ones(B, L, dtype=torch.bool, device=q.device)))
         return fused, None, []

@@ -9,9 +9,9 @@ def sinkhorn(cost: torch.Tensor, row_mask: torch.Tensor | None = None, col_mask:
              eps: float = 0.05, iters: int = 20) -> torch.Tensor:
     """Transport plan T (B, N, M) with uniform marginals over valid rows/cols: rows sum to 1/N, cols to 1/M.
 
-    Minimises <T, C> - eps * H(T). Multiplicative (not log-domain) updates: two batched mat-vecs per iteration;
-    safe for costs in [0, 1] with eps >= 0.02 (exp(-1/eps) stays far above float32's smallest normal).
-    Masked rows/cols get zero mass.
+    Minimises <T, C> - eps * H(T). Multiplicative (not log-domain) updates: two batched mat-vecs per
+    iteration; safe for costs in [0, 1] with eps >= 0.02 (exp(-1/eps) stays far above float32's smallest
+    normal). Masked rows/cols get zero mass.
     """
     B, N, M = cost.shape
     row_mask = torch.ones(B, N, dtype=torch.bool, device=cost.device) if row_mask is None else row_mask

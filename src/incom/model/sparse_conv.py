@@ -1,10 +1,10 @@
 """Sparse voxel convolution in plain PyTorch (MinkowskiEngine-style), checked against dense ``F.conv3d``.
 
 MinkowskiEngine does not build here and spconv's CPU path is broken, so this is a small gather-matmul-scatter
-implementation. Voxels are addressed by an int64 key ``batch | x | y | z`` (16 bits per axis, offset so negative
-coordinates work). Neighbours are looked up in a dense int32 table over the batch's bounding box when it is small
-(the usual case; ~2x faster than a binary search), else with ``torch.searchsorted`` on the sorted keys; the kernel
-map is cached on the :class:`SparseTensor` so every submanifold conv at one level reuses it.
+implementation. Voxels are addressed by an int64 key ``batch | x | y | z`` (16 bits per axis, offset so
+negative coordinates work). Neighbours are looked up in a dense int32 table over the batch's bounding box when
+it is small (the usual case; ~2x faster than a binary search), else with ``torch.searchsorted`` on the sorted
+keys; the kernel map is cached on the :class:`SparseTensor` so every submanifold conv at one level reuses it.
 """
 
 from __future__ import annotations
@@ -19,7 +19,8 @@ from torch import nn
 _BITS = 16
 _OFFSET = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
-COORD_LIMIT = _OFFSET - 8  # |x|,|y|,|z| bound; the margin keeps key(c) + key(offset) from spilling into the next field
+# |x|,|y|,|z| bound; the margin keeps key(c) + key(offset) from spilling into the next field
+COORD_LIMIT = _OFFSET - 8
 MAX_BATCH = 1 << (63 - 3 * _BITS)
 
 
@@ -27,8 +28,8 @@ MAX_BATCH = 1 << (63 - 3 * _BITS)
 class SparseTensor:
     """Features on occupied voxels. ``coords`` (L, 4) int64 = (batch, x, y, z) at this level's resolution.
 
-    ``stride`` is the voxel size relative to the base grid (1, 2, 4 ...). ``kmaps`` caches kernel maps for these
-    coords (shared by tensors with the same coords); never compare or print it.
+    ``stride`` is the voxel size relative to the base grid (1, 2, 4 ...). ``kmaps`` caches kernel maps for
+    these coords (shared by tensors with the same coords); never compare or print it.
     """
 
     coords: torch.Tensor
@@ -53,17 +54,18 @@ class SparseTensor:
 
 
 def check_coords(coords: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Raise if any coordinate is outside what the keys can hold; return the per-axis (min, max) of (b, x, y, z)."""
+    """Raise if a coordinate won't fit the keys; return the per-axis (min, max) of (b, x, y, z)."""
     lo, hi = coords.aminmax(dim=0)
     if int(lo[1:].min()) < -COORD_LIMIT or int(hi[1:].max()) > COORD_LIMIT:
-        raise ValueError(f"voxel coordinates exceed +-{COORD_LIMIT}: use a larger voxel_size or recentre the cloud")
+        raise ValueError(f"voxel coordinates exceed +-{COORD_LIMIT}: "
+                         "use a larger voxel_size or recentre the cloud")
     if int(lo[0]) < 0 or int(hi[0]) >= MAX_BATCH:
         raise ValueError(f"batch indices must be in 0..{MAX_BATCH - 1}, got {int(lo[0])}..{int(hi[0])}")
     return lo, hi
 
 
 def encode_keys(coords: torch.Tensor) -> torch.Tensor:
-    """(L, 4) int64 coords -> (L,) int64 keys, ordered batch-major then x, y, z (so sorting groups samples)."""
+    """(L, 4) int64 coords -> (L,) int64 keys, ordered batch-major, then x, y, z (sorting groups samples)."""
     if coords.numel():
         check_coords(coords)
     s = coords[:, 1:] + _OFFSET
@@ -78,7 +80,7 @@ def decode_keys(keys: torch.Tensor) -> torch.Tensor:
 
 def voxelize(points: torch.Tensor, feats: torch.Tensor, mask: torch.Tensor | None,
              voxel_size: float) -> SparseTensor:
-    """Mean-pool (B, N, C) point features into occupied voxels ``floor(p / voxel_size)``; masked points are dropped.
+    """Mean-pool unmasked (B, N, C) point features into occupied voxels ``floor(p / voxel_size)``.
 
     Sites come out sorted by key (batch-major). A sample with no valid point simply has no sites.
     """
@@ -112,10 +114,11 @@ def _kernel_offsets(kernel_size: int, device: torch.device) -> torch.Tensor:
 
 def _lookup_dense(coords: torch.Tensor, off: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
                   cells_limit: int) -> torch.Tensor | None:
-    """(K, L) index of the site at ``coords + off`` (-1 if empty) via a dense table over the padded bounding box.
+    """(K, L) index of the site at ``coords + off`` (-1 if empty) via a dense table over the padded
+    bounding box.
 
     Returns None when the box is too large (far-flung outliers); the table is a flat int32 array of
-    ``n_batches * box`` cells, padded by the kernel radius so every query stays in-bounds and inside its sample.
+    ``n_batches * box`` cells, padded by the kernel radius so every query stays in bounds and in its sample.
     """
     r = int(off.abs().max())
     size = (hi[1:] - lo[1:] + 1 + 2 * r).tolist()
@@ -134,7 +137,7 @@ def _lookup_dense(coords: torch.Tensor, off: torch.Tensor, lo: torch.Tensor, hi:
 
 
 def _lookup_sorted(coords: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
-    """Same as :func:`_lookup_dense` for any extent: binary search of neighbour keys in the sorted site keys."""
+    """:func:`_lookup_dense` for any extent: a binary search of neighbour keys in the sorted site keys."""
     keys = encode_keys(coords)
     order = torch.argsort(keys)
     sorted_keys = keys[order]
@@ -153,7 +156,8 @@ def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.T
     """Neighbour pairs of a submanifold conv, grouped by kernel offset (centre offset excluded).
 
     Returns (in_idx, out_idx, counts): for offset k (dense order, centre skipped) the pairs are the slice
-    ``sum(counts[:k]) : sum(counts[:k + 1])``; feature ``in_idx`` contributes to site ``out_idx``. Cached on ``x``.
+    ``sum(counts[:k]) : sum(counts[:k + 1])``; feature ``in_idx`` contributes to site ``out_idx``. Cached
+    on ``x``.
     """
     if kernel_size in x.kmaps:
         return x.kmaps[kernel_size]
@@ -193,7 +197,8 @@ class _SubmanifoldConvFn(torch.autograd.Function):
     """
 
     @staticmethod
-    @torch.amp.custom_fwd(device_type="cpu", cast_inputs=torch.float32)  # index_add_ needs one dtype; CPU autocast
+    # index_add_ needs one dtype; CPU autocast
+    @torch.amp.custom_fwd(device_type="cpu", cast_inputs=torch.float32)
     def forward(ctx, feats, weight, in_idx, out_idx, segments, centre):
         out = feats @ weight[centre]
         if segments:
@@ -235,8 +240,8 @@ class _SubmanifoldConvFn(torch.autograd.Function):
 class SubmanifoldConv3d(nn.Module):
     """k³ convolution evaluated only at the input's occupied sites; empty neighbours contribute zero.
 
-    ``weight`` is (k³, in, out) in dense order; equals ``F.conv3d(grid, dense_weight(), padding=k // 2)`` at the
-    occupied sites.
+    ``weight`` is (k³, in, out) in dense order; equals ``F.conv3d(grid, dense_weight(), padding=k // 2)`` at
+    the occupied sites.
     """
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 3, bias: bool = True):
@@ -266,8 +271,8 @@ class SubmanifoldConv3d(nn.Module):
 
 class SparseConv3d(nn.Module):
     """Strided downsampling conv with ``kernel_size == stride`` (non-overlapping cells, as MinkowskiEngine's
-    usual 2/2 downsampler): output sites = unique(floor(coord / stride)); equals dense ``F.conv3d(stride=stride)``
-    at those sites when the dense grid's origin is a multiple of ``stride``.
+    usual 2/2 downsampler): output sites = unique(floor(coord / stride)); equals dense
+    ``F.conv3d(stride=stride)`` at those sites when the dense grid's origin is a multiple of ``stride``.
     """
 
     def __init__(self, in_ch: int, out_ch: int, kernel_size: int = 2, stride: int = 2, bias: bool = True):
@@ -291,7 +296,8 @@ class SparseConv3d(nn.Module):
         cell = torch.div(xyz, s, rounding_mode="floor")
         local = xyz - cell * s  # position inside the cell = kernel tap, in [0, s)³
         tap = (local[:, 0] * s + local[:, 1]) * s + local[:, 2]
-        keys, out_idx = torch.unique(encode_keys(torch.cat((x.coords[:, :1], cell), dim=1)), return_inverse=True)
+        keys, out_idx = torch.unique(encode_keys(torch.cat((x.coords[:, :1], cell), dim=1)),
+                                     return_inverse=True)
         # Each (cell, tap) slot holds exactly one input voxel, so a copy (not a sum) builds the im2col matrix.
         cols = x.feats.new_zeros(keys.numel() * K, self.in_ch).index_copy(0, out_idx * K + tap, x.feats)
         out = cols.reshape(keys.numel(), K * self.in_ch) @ self.weight.reshape(K * self.in_ch, self.out_ch)

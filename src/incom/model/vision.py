@@ -1,4 +1,4 @@
-"""DINOv2 (transformers) with rsLoRA (peft) -> three levels of 2D patch tokens, a global token, 3D patch positions."""
+"""DINOv2 (transformers) + rsLoRA (peft) -> 3 levels of 2D patch tokens, global token, 3D patch positions."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ from incom.geometry import backproject
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-HF_ID = "facebook/dinov2-base"  # download it once (huggingface-cli download facebook/dinov2-base --local-dir DIR)
+# download it once: huggingface-cli download facebook/dinov2-base --local-dir DIR
+HF_ID = "facebook/dinov2-base"
 
 
 @dataclass
@@ -47,12 +48,13 @@ def build_backbone(cfg: VisionConfig) -> nn.Module:
         model = Dinov2Model.from_pretrained(cfg.pretrained_path, local_files_only=True)
         got = (model.config.hidden_size, model.config.num_hidden_layers, model.config.patch_size)
         if got != (cfg.hidden_size, cfg.num_layers, cfg.patch_size):
-            raise ValueError(f"DINOv2 at {cfg.pretrained_path} has (hidden, layers, patch) {got}, config says "
-                             f"{(cfg.hidden_size, cfg.num_layers, cfg.patch_size)}")
+            raise ValueError(f"DINOv2 at {cfg.pretrained_path} has (hidden, layers, patch) {got}, "
+                             f"config says {(cfg.hidden_size, cfg.num_layers, cfg.patch_size)}")
     else:
         model = Dinov2Model(Dinov2Config(
             hidden_size=cfg.hidden_size, num_hidden_layers=cfg.num_layers, num_attention_heads=cfg.num_heads,
-            intermediate_size=cfg.hidden_size * cfg.mlp_ratio, patch_size=cfg.patch_size, image_size=cfg.image_size))
+            intermediate_size=cfg.hidden_size * cfg.mlp_ratio, patch_size=cfg.patch_size,
+            image_size=cfg.image_size))
     if max(cfg.levels) > cfg.num_layers:
         raise ValueError(f"vision levels {cfg.levels} exceed the backbone's {cfg.num_layers} layers")
     if cfg.finetune == "lora":
@@ -113,8 +115,8 @@ class VisionEncoder(nn.Module):
                         image_hw: tuple[int, int]) -> torch.Tensor:
         """Back-project each patch centre into the base frame -> (B, V*P, 3), as PETR/DSPv2 do.
 
-        Patch depth = mean valid depth inside the patch; patches without valid depth (or no depth input at all)
-        sit at ``fallback_depth`` metres along their ray.
+        Patch depth = mean valid depth inside the patch; patches without valid depth (or no depth input at
+        all) sit at ``fallback_depth`` metres along their ray.
         """
         g = self.grid
         H, W = image_hw
@@ -136,15 +138,17 @@ class VisionEncoder(nn.Module):
     def patch_attention(self, images: torch.Tensor, query_patches) -> torch.Tensor:
         """Head-averaged attention from query patches to all patches at each S/M/D level -> (levels, V, Q, P).
 
-        ``images`` (V, 3, H, W) uint8 are one observation's views; ``query_patches`` are Q row-major patch indices.
-        A level's map is the attention of the layer producing that hidden state; its CLS column is dropped and
-        each row renormalised, so every map is a distribution over the P patches. Runs once with eager attention
-        (sdpa returns no weights) in eval mode, then restores the previous implementation and mode.
+        ``images`` (V, 3, H, W) uint8 are one observation's views; ``query_patches`` are Q row-major patch
+        indices. A level's map is the attention of the layer producing that hidden state; its CLS column is
+        dropped and each row renormalised, so every map is a distribution over the P patches. Runs once with
+        eager attention (sdpa returns no weights) in eval mode, then restores the previous implementation
+        and mode.
         """
         if images.dim() != 4:
             raise ValueError(f"patch_attention: images must be (V, 3, H, W), got shape {tuple(images.shape)}")
         if min(self.cfg.levels) < 1:
-            raise ValueError(f"patch_attention: level 0 is the embeddings, no attention layer ({self.cfg.levels})")
+            raise ValueError(f"patch_attention: level 0 is the embeddings, no attention layer "
+                             f"({self.cfg.levels})")
         P = self.grid ** 2
         q = torch.as_tensor(query_patches, dtype=torch.long, device=images.device)
         if q.dim() != 1 or q.numel() == 0 or q.min() < 0 or q.max() >= P:
@@ -162,7 +166,8 @@ class VisionEncoder(nn.Module):
         for idx in self.cfg.levels:
             att = attentions[idx - 1].float().mean(1)  # (V, 1+P, 1+P), heads averaged
             if att.shape[-1] != P + 1:
-                raise ValueError(f"patch_attention: layer {idx} attends over {att.shape[-1]} tokens, expected 1+{P}")
+                raise ValueError(f"patch_attention: layer {idx} attends over {att.shape[-1]} tokens, "
+                                 f"expected 1+{P}")
             att = att[:, 1:, 1:][:, q]
             maps.append(att / att.sum(-1, keepdim=True))
         return torch.stack(maps)

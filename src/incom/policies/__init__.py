@@ -1,10 +1,10 @@
 """Policies the CLI can train; importing this package registers them by name."""
 
+import importlib as _importlib
+
 from incom.policies.base import Policy, available_policies, policy_class, register_policy
 
 # Each import registers one policy name; a missing optional file must not hide the others.
-import importlib as _importlib
-
 for _mod in ("incom", "dp", "act", "dspv2", "wbvima", "mlp"):
     try:
         _importlib.import_module(f"incom.policies.{_mod}")

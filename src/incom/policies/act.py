@@ -1,4 +1,4 @@
-"""ACT baseline (Zhao et al. 2023): CVAE transformer predicting an action chunk, temporal ensembling at run time.
+"""ACT baseline (Zhao et al. 2023): CVAE transformer predicting action chunks, temporal ensembling at runtime.
 
 Choices: depth is a fourth input channel of the (shared, from-scratch) ResNet; the action history is one
 extra encoder token next to proprio; positional embeddings are added once at the input (DETR adds them in
@@ -25,7 +25,8 @@ from incom.policies.dp import history_features, masked_mean
 def sine_1d(n: int, dim: int, device: torch.device) -> torch.Tensor:
     """Transformer sinusoidal table (n, dim)."""
     pos = torch.arange(n, device=device, dtype=torch.float32)[:, None]
-    freqs = torch.exp(torch.arange(0, dim, 2, device=device, dtype=torch.float32) * (-math.log(10000.0) / dim))
+    freqs = torch.exp(torch.arange(0, dim, 2, device=device, dtype=torch.float32)
+                      * (-math.log(10000.0) / dim))
     table = torch.zeros(n, dim, device=device)
     table[:, 0::2], table[:, 1::2] = torch.sin(pos * freqs), torch.cos(pos * freqs)
     return table
@@ -52,10 +53,11 @@ class TemporalEnsembler:
     def update(self, chunk: torch.Tensor) -> torch.Tensor:
         """Add the chunk (B, Tp, A) predicted now; return the ensembled action (B, A) for now."""
         if chunk.dim() != 3 or chunk.shape[1] != self.horizon:
-            raise ValueError(f"temporal ensembling: chunk has shape {tuple(chunk.shape)}, expected (B, {self.horizon}, A)")
+            raise ValueError(f"temporal ensembling: chunk has shape {tuple(chunk.shape)}, "
+                             f"expected (B, {self.horizon}, A)")
         if self.chunks and self.chunks[-1].shape != chunk.shape:
-            raise ValueError(f"temporal ensembling: chunk shape {tuple(chunk.shape)} differs from the previous "
-                             f"{tuple(self.chunks[-1].shape)}; call reset() between episodes")
+            raise ValueError(f"temporal ensembling: chunk shape {tuple(chunk.shape)} differs from the "
+                             f"previous {tuple(self.chunks[-1].shape)}; call reset() between episodes")
         self.chunks = (self.chunks + [chunk])[-self.horizon:]
         n = len(self.chunks)
         preds = torch.stack([c[:, n - 1 - k] for k, c in enumerate(self.chunks)])  # (n, B, A)
@@ -78,7 +80,7 @@ class ACTConfig(PolicyConfig):
     ensemble_coeff: float = ranged(0.01, lo=0)  # m in exp(-m i)
 
     def batch_spec(self) -> BatchSpec:
-        """Images at the ResNet's size (depth optional: zeros = "no depth"); never points or camera geometry."""
+        """Images at the ResNet's size (depth optional: zeros = "no depth"); no points or camera geometry."""
         return dataclasses.replace(super().batch_spec(), needs_points=False, needs_images=True,
                                    image_size=self.vision.image_size)
 

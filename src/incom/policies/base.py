@@ -61,8 +61,8 @@ class Policy(nn.Module, ABC):
     def __init_subclass__(cls, **kwargs):
         super().__init_subclass__(**kwargs)
         if "predict_action_chunk" in vars(cls):
-            raise TypeError(f"{cls.__name__} overrides predict_action_chunk; implement _predict_chunk instead "
-                            "(the base method validates the obs and refuses non-finite actions)")
+            raise TypeError(f"{cls.__name__} overrides predict_action_chunk; implement _predict_chunk "
+                            "instead (the base method validates the obs and refuses non-finite actions)")
 
     def __init__(self, config: PolicyConfig):
         super().__init__()
@@ -89,7 +89,7 @@ class Policy(nn.Module, ABC):
         return validate_batch(batch, self.config.batch_spec(), train=train)
 
     def prepare_batch(self, batch: Batch, *, train: bool = False) -> Batch:
-        """``batch`` validated, its float tensors in the model's dtype (a new dict; the caller's is untouched)."""
+        """``batch`` validated, float tensors in the model's dtype (a new dict; the caller's is untouched)."""
         self.validate(batch, train=train)
         dtype = next((p.dtype for p in self.parameters() if p.is_floating_point()), torch.float32)
         return cast_floats(batch, dtype)
@@ -99,15 +99,17 @@ class Policy(nn.Module, ABC):
         """Training loss (scalar tensor) and a dict of floats/tensors to log."""
 
     @torch.no_grad()
-    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None, **options) -> torch.Tensor:
+    def predict_action_chunk(self, obs: Batch, generator: torch.Generator | None = None,
+                             **options) -> torch.Tensor:
         """(B, Tp, A) actions in the robot's units from ``_predict_chunk`` on the prepared ``obs``.
 
         Raises ValueError naming the field for a bad ``obs``, and NonFiniteActionError rather than return a
         NaN/Inf action. ``options`` are policy-specific sampling inputs (InCoM: ``noise``)."""
         actions = self._predict_chunk(self.prepare_batch(obs), generator, **options)
         if not torch.isfinite(actions).all():
-            raise NonFiniteActionError(f"{type(self).__name__} computed non-finite actions for this observation; "
-                                       "check that its inputs are in the units the policy was trained on")
+            raise NonFiniteActionError(f"{type(self).__name__} computed non-finite actions for this "
+                                       "observation; check that its inputs are in the units the policy was "
+                                       "trained on")
         return actions
 
     @abstractmethod
@@ -145,8 +147,8 @@ class Policy(nn.Module, ABC):
              overrides: dict | None = None) -> Policy:
         """Load any registered policy saved by ``save``; raises ValueError on missing/corrupt files.
 
-        ``overrides`` (dotted config keys) change inference settings, e.g. ``{"flow_temperature": 0}``; one that
-        changes the architecture fails the weight check below with the mismatching keys named."""
+        ``overrides`` (dotted config keys) change inference settings, e.g. ``{"flow_temperature": 0}``; one
+        that changes the architecture fails the weight check below with the mismatching keys named."""
         directory = Path(directory)
         meta = read_policy_meta(directory)
         klass = policy_class(meta["policy"])

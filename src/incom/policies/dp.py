@@ -57,7 +57,7 @@ class DPConfig(PolicyConfig):
         check_inference_steps(self)
 
     def batch_spec(self) -> BatchSpec:
-        """Images at the ResNet's size (depth optional: zeros = "no depth"); never points or camera geometry."""
+        """Images at the ResNet's size (depth optional: zeros = "no depth"); no points or camera geometry."""
         return dataclasses.replace(super().batch_spec(), needs_points=False, needs_images=True,
                                    image_size=self.vision.image_size)
 
@@ -99,7 +99,8 @@ class DiffusionPolicy(Policy):
         v = self.config.vision
         views = rgbd_views(batch["images"], batch.get("depth"), v.image_size, v.depth_max)
         feats = [enc(views[:, i]) for i, enc in enumerate(self.encoders)]
-        feats += [self.normalizer.normalize_proprio(batch["proprio"]), history_features(self, batch).flatten(1)]
+        feats += [self.normalizer.normalize_proprio(batch["proprio"]),
+                  history_features(self, batch).flatten(1)]
         return torch.cat(feats, dim=-1)
 
     def forward(self, batch: Batch) -> tuple[torch.Tensor, dict]:
@@ -118,5 +119,6 @@ class DiffusionPolicy(Policy):
         cond = self.encode_obs(obs)
         x = draw_noise((B, c.horizon, c.action_dim), generator, cond.device)
         method = "ddpm" if c.num_inference_steps == c.num_train_steps else "ddim"
-        x = self.scheduler.sample(lambda xt, t: self.unet(xt, t, cond), x, c.num_inference_steps, method, generator)
+        x = self.scheduler.sample(lambda xt, t: self.unet(xt, t, cond), x, c.num_inference_steps, method,
+                                  generator)
         return self.normalizer.unnormalize_action(x)

@@ -8,7 +8,7 @@ from __future__ import annotations
 from incom.policies.base import register_policy
 from incom.policies.incom import InComPolicy
 
-DSPV2 = dict(fusion="qformer", scale_weights="single_scale", decoder="dense")
+DSPV2 = {"fusion": "qformer", "scale_weights": "single_scale", "decoder": "dense"}
 
 
 @register_policy("dspv2")

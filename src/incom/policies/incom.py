@@ -52,8 +52,8 @@ class InComConfig(PolicyConfig):
     history_layers: int = ranged(2, lo=1)
     history_heads: int = ranged(4, lo=1)
     history_tokens: bool = False  # also put the raw action-history tokens into c ("w/o intent modulation")
-    # h_t is also a token of c (the paper's c = psi(O_t, a_{t-H:t-1})); False = the history reaches the decoder
-    # only through the scale weights, which keeps a policy from copying its last action (causal confusion).
+    # h_t is also a token of c (the paper's c = psi(O_t, a_{t-H:t-1})); False = the history reaches the
+    # decoder only via the scale weights, which stops a policy copying its last action (causal confusion).
     intent_token: bool = True
     # Which proprio entries the policy reads (None = all); e.g. qpos + tcp pose without the joint velocities.
     proprio_dims: tuple[int, ...] | None = ranged(None, lo=0)
@@ -63,10 +63,10 @@ class InComConfig(PolicyConfig):
     decoder_heads: int = ranged(8, lo=1)
     stop_gradient: bool = True
     trend_token: bool = True
-    # The decoder also reads the proprio embedding as a global vector (DCFMDecoder docstring); False = token only.
+    # The decoder also reads the proprio embedding as a global vector (see DCFMDecoder); False = token only.
     global_cond: bool = False
-    # Every DCFM block modulated (adaLN-Zero) by flow time + the proprio and intent embeddings (DCFMDecoder docstring);
-    # the dense head adds the same vector to its queries.
+    # Every DCFM block modulated (adaLN-Zero) by flow time + the proprio and intent embeddings (DCFMDecoder
+    # docstring); the dense head adds the same vector to its queries.
     adaln: bool = False
     flow_samples: int = ranged(1, lo=1)  # (t, noise) draws per encoded observation in training (FlowHead)
     flow_steps: int = ranged(10, lo=1)
@@ -89,28 +89,30 @@ class InComConfig(PolicyConfig):
         if self.proprio_dims is not None:
             bad = [i for i in self.proprio_dims if not 0 <= i < self.proprio_dim]
             if bad or not self.proprio_dims or len(set(self.proprio_dims)) != len(self.proprio_dims):
-                raise ValueError(f"InComConfig.proprio_dims must be distinct indices in [0, {self.proprio_dim}), "
-                                 f"got {self.proprio_dims}")
+                raise ValueError("InComConfig.proprio_dims must be distinct indices in "
+                                 f"[0, {self.proprio_dim}), got {self.proprio_dims}")
 
     def batch_spec(self) -> BatchSpec:
-        """Points (+ colours with ``points.use_rgb``), images and the camera geometry DARM places patches with;
-        depth optional (patches without it sit at ``vision.fallback_depth``)."""
-        return dataclasses.replace(super().batch_spec(), needs_points=True, needs_point_rgb=self.points.use_rgb,
+        """Points (+ colours with ``points.use_rgb``), images and the camera geometry DARM places patches
+        with; depth optional (patches without it sit at ``vision.fallback_depth``)."""
+        return dataclasses.replace(super().batch_spec(), needs_points=True,
+                                   needs_point_rgb=self.points.use_rgb,
                                    needs_images=True, needs_camera_geometry=True,
                                    image_size=self.vision.image_size, n_points=self.points.n_points)
 
 
 PRESETS = {
-    # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to preserve),
-    # levels = layers 2/3/4, 128-d model. Deviations for learning in a CPU budget (benchmarks/results/learning.md):
-    # adaLN conditioning of DCFM on proprio + intent, 4 flow draws per encoded observation, 32 voxel tokens a level.
-    "tiny": dict(dim=128, decoder_heads=4, proprio_dim=37, adaln=True, flow_samples=4,
-                 vision=VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4), image_size=84,
-                                     finetune="full"),
-                 points=PointsConfig(channels=(16, 32, 64), max_tokens=32, voxel_size=0.06)),
+    # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to
+    # preserve), levels = layers 2/3/4, 128-d model. Deviations for learning in a CPU budget
+    # (benchmarks/results/learning.md): adaLN conditioning of DCFM on proprio + intent, 4 flow draws per
+    # encoded observation, 32 voxel tokens a level.
+    "tiny": {"dim": 128, "decoder_heads": 4, "proprio_dim": 37, "adaln": True, "flow_samples": 4,
+             "vision": VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4),
+                                    image_size=84, finetune="full"),
+             "points": PointsConfig(channels=(16, 32, 64), max_tokens=32, voxel_size=0.06)},
     # Paper App. "Policy Implementation Details": DINOv2-base + rsLoRA, 256-d, 4 blocks x 8 heads, H = Tp = 8.
-    "paper": dict(dim=256, proprio_dim=37, vision=PAPER_VISION,
-                  points=PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)),
+    "paper": {"dim": 256, "proprio_dim": 37, "vision": PAPER_VISION,
+              "points": PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)},
 }
 
 
@@ -133,14 +135,16 @@ class InComPolicy(Policy):
         super().__init__(config)
         c, D = config, config.dim
         self.vision = VisionEncoder(c.vision)
-        self.points = SparsePointEncoder(out_dim=D, channels=c.points.channels, voxel_size=c.points.voxel_size,
-                                         use_rgb=c.points.use_rgb, max_tokens=c.points.max_tokens)
+        self.points = SparsePointEncoder(out_dim=D, channels=c.points.channels,
+                                         voxel_size=c.points.voxel_size, use_rgb=c.points.use_rgb,
+                                         max_tokens=c.points.max_tokens)
         self.patch_proj = nn.ModuleList(nn.Sequential(nn.Linear(c.vision.hidden_size, D), nn.LayerNorm(D))
                                         for _ in range(3))
         pos = PositionEncoder(D)
         self.fusion = (DARM(D, c.darm, pos) if c.fusion == "darm"
                        else QFormerFusion(D, pos, num_queries=c.qformer_queries))
-        self.idppm = IDPPM(c.action_dim, c.vision.hidden_size, D, c.history_layers, c.history_heads, c.history)
+        self.idppm = IDPPM(c.action_dim, c.vision.hidden_size, D, c.history_layers, c.history_heads,
+                           c.history)
         self.level_embed = nn.Parameter(torch.randn(3, D) * 0.02)
         self.proprio_in = nn.Linear(c.proprio_dim if c.proprio_dims is None else len(c.proprio_dims), D)
         self.history_in = nn.Linear(c.action_dim, D) if c.history_tokens else None
@@ -149,10 +153,10 @@ class InComPolicy(Policy):
                                   c.global_cond or c.adaln)
         else:
             net = DCFMDecoder(self.layout, c.horizon, D, c.decoder_heads, c.decoder_blocks, mode=c.decoder,
-                              stop_gradient=c.stop_gradient, trend_token=c.trend_token, global_cond=c.global_cond,
-                              adaln=c.adaln)
-            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature, c.flow_prediction,
-                                 c.flow_samples)
+                              stop_gradient=c.stop_gradient, trend_token=c.trend_token,
+                              global_cond=c.global_cond, adaln=c.adaln)
+            self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature,
+                                 c.flow_prediction, c.flow_samples)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
@@ -174,7 +178,8 @@ class InComPolicy(Policy):
         (``with_losses=False``: none, for inference)."""
         patch_levels, v_global = self.vision(batch["images"])
         patch_pos = self.vision.patch_positions(batch.get("depth"), batch["intrinsics"].float(),
-                                                batch["cam_to_base"].float(), tuple(batch["images"].shape[-2:]))
+                                                batch["cam_to_base"].float(),
+                                                tuple(batch["images"].shape[-2:]))
         patch_mask = torch.ones(patch_pos.shape[:2], dtype=torch.bool, device=patch_pos.device)
         patches = [TokenSet(proj(f), patch_pos, patch_mask) for proj, f in zip(self.patch_proj, patch_levels)]
         pts_mask = batch.get("point_mask")
@@ -206,7 +211,8 @@ class InComPolicy(Policy):
                 "attn": attn}
 
     def _global_vector(self, proprio: torch.Tensor, h: torch.Tensor) -> torch.Tensor | None:
-        """What DCFM reads besides c: adaLN's proprio (+ h_t unless ``intent_token=False``), global_cond's proprio."""
+        """What DCFM reads besides c: adaLN's proprio (+ h_t unless ``intent_token=False``), global_cond's
+        proprio."""
         c = self.config
         if c.adaln:
             return proprio + h if c.intent_token else proprio
@@ -227,14 +233,14 @@ class InComPolicy(Policy):
         norm = self._normalized(batch)
         enc = self.encode(batch, norm)
         target = self.normalizer.normalize_action(batch["actions"].float())
-        flow, logs = self.head.loss(enc["cond"], enc["cond_mask"], target, batch.get("action_mask"), generator,
-                                    glob=enc["glob"])
+        flow, logs = self.head.loss(enc["cond"], enc["cond_mask"], target, batch.get("action_mask"),
+                                    generator, glob=enc["glob"])
         total = flow
         logs["loss/flow"] = flow.detach()
         if c.scale_weights == "intent":
             # Robot units: the kinematic target measures motion, which normalisation would offset and rescale.
-            i_base, i_arm = kinematic_activity(batch["action_history"].float(), norm["history_mask"], self.layout,
-                                               c.kinematic_alpha)
+            i_base, i_arm = kinematic_activity(batch["action_history"].float(), norm["history_mask"],
+                                               self.layout, c.kinematic_alpha)
             w_star = kinematic_target(i_base, i_arm)
             l_scale = scale_loss(enc["logits"], w_star, c.lambda_ent)
             total = total + c.lambda_scale * l_scale
@@ -251,5 +257,6 @@ class InComPolicy(Policy):
                        noise: torch.Tensor | None = None) -> torch.Tensor:
         enc = self.encode(obs, self._normalized(obs), with_losses=False)
         self.last_scale_weights = enc["w"].detach()
-        actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise, glob=enc["glob"])
+        actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise,
+                                   glob=enc["glob"])
         return self.normalizer.unnormalize_action(actions.clamp(-1, 1))

@@ -1,8 +1,8 @@
 """The floor: an MLP from proprio + action history to the action chunk, no images, no points.
 
-Every table's first row and the test suite's learning sanity check. Regression (masked MSE in normalised units),
-not a generative head: the floor should be the simplest policy that can solve a task whose state is in the proprio
-(our ``close``/``open`` scenes, where the counter is fixed and qpos holds the base pose).
+Every table's first row and the test suite's learning sanity check. Regression (masked MSE in normalised
+units), not a generative head: the floor should be the simplest policy that can solve a task whose state is in
+the proprio (our ``close``/``open`` scenes, where the counter is fixed and qpos holds the base pose).
 """
 
 from __future__ import annotations

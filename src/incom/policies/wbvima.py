@@ -64,8 +64,10 @@ class WBVIMAPolicy(Policy):
         c, D = config, config.embed_dim
         if c.horizon % 2 ** (len(c.down_dims) - 1):
             raise ValueError(f"wbvima: horizon {c.horizon} must be divisible by 2**(len(down_dims)-1)")
-        if len(c.point_low) != 3 or len(c.point_high) != 3 or any(h <= l for l, h in zip(c.point_low, c.point_high)):
-            raise ValueError(f"wbvima: point_low {c.point_low} / point_high {c.point_high} must be 3 increasing bounds")
+        if (len(c.point_low) != 3 or len(c.point_high) != 3
+                or any(h <= l for l, h in zip(c.point_low, c.point_high))):
+            raise ValueError(f"wbvima: point_low {c.point_low} / point_high {c.point_high} "
+                             "must be 3 increasing bounds")
         self.base_idx, self.arm_idx = list(self.layout.base), list(self.layout.arm)
         self.pointnet = PointNet(c.point_hidden_dim, c.point_hidden_depth, D)
         self.proprio_mlp = nn.Sequential(nn.Linear(c.proprio_dim, D), nn.GELU(), nn.Linear(D, D))
@@ -87,7 +89,8 @@ class WBVIMAPolicy(Policy):
         if preset == "paper":
             return WBVIMAConfig()
         if preset == "tiny":
-            return WBVIMAConfig(point_hidden_dim=64, embed_dim=96, n_heads=4, down_dims=(32, 64), step_embed_dim=32)
+            return WBVIMAConfig(point_hidden_dim=64, embed_dim=96, n_heads=4, down_dims=(32, 64),
+                                step_embed_dim=32)
         raise ValueError(f"wbvima: unknown preset {preset!r}; use 'tiny' or 'paper'")
 
     def encode_obs(self, batch: Batch) -> torch.Tensor:
@@ -99,7 +102,8 @@ class WBVIMAPolicy(Policy):
         pts = self.pointnet(xyz, batch.get("point_rgb"), batch.get("point_mask"))
         hist = history_features(self, batch)
         B = pts.shape[0]
-        tokens = torch.cat([pts[:, None], self.proprio_mlp(self.normalizer.normalize_proprio(batch["proprio"]))[:, None],
+        proprio = self.proprio_mlp(self.normalizer.normalize_proprio(batch["proprio"]))
+        tokens = torch.cat([pts[:, None], proprio[:, None],
                             self.history_proj(hist), self.readout.expand(B, 1, -1)], dim=1) + self.pos
         pad = torch.zeros(tokens.shape[:2], dtype=torch.bool, device=tokens.device)
         pad[:, 2:2 + c.history] = hist[..., -1] < 0.5  # padded history steps are not attended to

@@ -13,7 +13,8 @@ import torch
 
 
 def squared_cosine_betas(num_steps: int, max_beta: float = 0.999) -> torch.Tensor:
-    """Nichol & Dhariwal's cosine schedule: beta_t = 1 - abar(t+1)/abar(t), abar(s) = cos²((s/T + .008)/1.008 · π/2)."""
+    """Nichol & Dhariwal's cosine schedule: beta_t = 1 - abar(t+1)/abar(t),
+    abar(s) = cos²((s/T + .008)/1.008 · π/2)."""
     if num_steps < 1:
         raise ValueError(f"num_steps must be >= 1, got {num_steps}")
 
@@ -93,13 +94,15 @@ class NoiseScheduler:
         return [i * ratio for i in reversed(range(num_steps))]
 
     def sample(self, denoise_fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], x_T: torch.Tensor,
-               num_steps: int, method: str = "ddpm", generator: torch.Generator | None = None) -> torch.Tensor:
+               num_steps: int, method: str = "ddpm",
+               generator: torch.Generator | None = None) -> torch.Tensor:
         """Run the reverse process from noise ``x_T``; DDPM uses ``generator`` for its per-step noise."""
         if method not in ("ddpm", "ddim"):
             raise ValueError(f"unknown sampler {method!r}; use 'ddpm' or 'ddim'")
         steps = self.inference_timesteps(num_steps)
         if method == "ddpm" and num_steps != self.num_train_steps:
-            raise ValueError(f"DDPM sampling needs all {self.num_train_steps} steps, got {num_steps}; use 'ddim'")
+            raise ValueError(f"DDPM sampling needs all {self.num_train_steps} steps, got {num_steps}; "
+                             "use 'ddim'")
         x = x_T
         for i, t in enumerate(steps):
             eps = denoise_fn(x, torch.full((x.shape[0],), t, device=x.device, dtype=torch.long))

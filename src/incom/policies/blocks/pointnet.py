@@ -1,4 +1,4 @@
-"""PointNet over coloured points (BRS / WB-VIMA's point-cloud encoder): shared per-point MLP, masked max-pool."""
+"""PointNet over coloured points (BRS / WB-VIMA's point encoder): shared per-point MLP, masked max-pool."""
 
 from __future__ import annotations
 

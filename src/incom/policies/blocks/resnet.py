@@ -32,7 +32,8 @@ def rgbd_views(images: torch.Tensor, depth: torch.Tensor | None, size: int, dept
     """
     B, V, _, H, W = images.shape
     rgb = images.reshape(B * V, 3, H, W).float() / 127.5 - 1.0
-    d = torch.zeros(B * V, 1, H, W, device=images.device) if depth is None else depth.reshape(B * V, 1, H, W).float()
+    d = (torch.zeros(B * V, 1, H, W, device=images.device) if depth is None
+         else depth.reshape(B * V, 1, H, W).float())
     d = (d / depth_max).clamp(0.0, 1.0)
     if (H, W) != (size, size):
         rgb = F.interpolate(rgb, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
@@ -61,7 +62,8 @@ class RGBDResNet(nn.Module):
     def __init__(self, cfg: ResNetConfig, in_channels: int = 4):
         super().__init__()
         if len(cfg.widths) != len(cfg.blocks) or not cfg.widths:
-            raise ValueError(f"ResNetConfig: widths {cfg.widths} and blocks {cfg.blocks} must be non-empty, same length")
+            raise ValueError(f"ResNetConfig: widths {cfg.widths} and blocks {cfg.blocks} must be non-empty, "
+                             "same length")
         w0 = cfg.widths[0]
         stem = [nn.Conv2d(in_channels, w0, 7, 2, 3, bias=False), nn.GroupNorm(cfg.groups, w0), nn.ReLU()]
         self.stem = nn.Sequential(*stem, *([nn.MaxPool2d(3, 2, 1)] if cfg.stem_pool else []))
@@ -78,7 +80,7 @@ class RGBDResNet(nn.Module):
 
 
 class SpatialSoftmax(nn.Module):
-    """Keypoints: a 1x1 conv to K maps, softmax over space, expected (x, y) in [-1, 1] -> (N, 2K) (robomimic)."""
+    """Keypoints (robomimic): 1x1 conv to K maps, spatial softmax, expected (x, y) in [-1, 1] -> (N, 2K)."""
 
     def __init__(self, in_channels: int, num_kp: int):
         super().__init__()
@@ -96,7 +98,7 @@ class SpatialSoftmax(nn.Module):
 
 
 class RGBDEncoder(nn.Module):
-    """One view -> a feature vector: ResNet, spatial-softmax keypoints, linear (Diffusion Policy's obs encoder)."""
+    """One view -> features: ResNet, spatial-softmax keypoints, linear (Diffusion Policy's obs encoder)."""
 
     def __init__(self, cfg: ResNetConfig, num_kp: int, out_dim: int):
         super().__init__()

@@ -1,4 +1,4 @@
-"""Diffusion Policy's 1D temporal conditional UNet: residual conv blocks with FiLM on (timestep, global cond)."""
+"""Diffusion Policy's 1D temporal conditional UNet: residual conv blocks, FiLM on (timestep, global cond)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,8 @@ class Conv1dBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish, length preserving."""
 
     def __init__(self, c_in: int, c_out: int, kernel: int, groups: int):
-        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out), nn.Mish())
+        super().__init__(nn.Conv1d(c_in, c_out, kernel, padding=kernel // 2), nn.GroupNorm(groups, c_out),
+                         nn.Mish())
 
 
 class CondResBlock1D(nn.Module):
@@ -54,7 +55,8 @@ class ConditionalUnet1D(nn.Module):
                  step_embed_dim: int = 128, kernel: int = 5, groups: int = 8):
         super().__init__()
         self.levels = len(down_dims)
-        self.step_emb = nn.Sequential(SinusoidalPosEmb(step_embed_dim), nn.Linear(step_embed_dim, 4 * step_embed_dim),
+        self.step_emb = nn.Sequential(SinusoidalPosEmb(step_embed_dim),
+                                      nn.Linear(step_embed_dim, 4 * step_embed_dim),
                                       nn.Mish(), nn.Linear(4 * step_embed_dim, step_embed_dim))
         cond_dim = step_embed_dim + global_cond_dim
         dims = (action_dim,) + tuple(down_dims)
@@ -66,15 +68,18 @@ class ConditionalUnet1D(nn.Module):
         for i, (a, b) in enumerate(pairwise(dims)):
             last = i == self.levels - 1
             self.down.append(nn.ModuleList([res(a, b), res(b, b),
-                                            nn.Identity() if last else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
+                                            nn.Identity() if last
+                                            else nn.Conv1d(b, b, 3, stride=2, padding=1)]))
         self.mid = nn.ModuleList([res(dims[-1], dims[-1]), res(dims[-1], dims[-1])])
         self.up = nn.ModuleList()
         for a, b in reversed(list(pairwise(dims[1:]))):
-            self.up.append(nn.ModuleList([res(2 * b, a), res(a, a), nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
+            self.up.append(nn.ModuleList([res(2 * b, a), res(a, a),
+                                          nn.ConvTranspose1d(a, a, 4, stride=2, padding=1)]))
         self.final = nn.Sequential(Conv1dBlock(down_dims[0], down_dims[0], kernel, groups),
                                    nn.Conv1d(down_dims[0], action_dim, 1))
 
-    def forward(self, sample: torch.Tensor, timestep: torch.Tensor, global_cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, sample: torch.Tensor, timestep: torch.Tensor,
+                global_cond: torch.Tensor) -> torch.Tensor:
         T = sample.shape[1]
         if T % (2 ** (self.levels - 1)):
             raise ValueError(f"UNet1D: horizon {T} is not divisible by 2**{self.levels - 1}; "
