@@ -36,20 +36,12 @@ def machine() -> str:
 
 def speed(args) -> str:
     import incom.envs as E
-    from incom.envs.experts import Expert
 
     t0 = time.perf_counter()
     env = E.make("pick", render=not args.state_only)
     env.reset(seed=0)
     start = time.perf_counter() - t0
-    expert, n, t0, c0 = Expert(env.unwrapped), 0, time.perf_counter(), time.process_time()
-    for _ in tqdm(range(args.steps), desc="steps"):
-        _, _, term, trunc, _ = env.step(expert.act())
-        n += 1
-        if term or trunc:
-            env.reset(seed=n)
-            expert = Expert(env.unwrapped)
-    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n, dt, cpu = expert_steps(env, args.steps, "steps", every=1)
     env.close()
     mode = "state only" if args.state_only else "head+hand RGB-D 128x128 + fused point cloud (1024)"
     # CPU time (all threads) per step is less sensitive than wall time to other jobs sharing the cores
@@ -57,23 +49,29 @@ def speed(args) -> str:
             f"{1000 * cpu / n:.0f} ms/step CPU | create+first reset {start:.1f} s | {machine()} |")
 
 
+def expert_steps(env, steps: int, desc: str, every: int) -> tuple[int, float, float]:
+    """Expert steps, observing every ``every``-th, resetting at episode ends: (n, wall s, CPU s)."""
+    from incom.envs.experts import Expert
+
+    expert, n, t0, c0 = Expert(env.unwrapped), 0, time.perf_counter(), time.process_time()
+    for _ in tqdm(range(steps), desc=desc):
+        _, _, term, trunc, _ = env.step(expert.act(), observe=(n + 1) % every == 0)
+        n += 1
+        if term or trunc:
+            env.reset(seed=n)
+            expert = Expert(env.unwrapped)
+    return n, time.perf_counter() - t0, time.process_time() - c0
+
+
 def rollout_speed(args) -> str:
     """Policy-steps/s of an evaluation-style rollout: an observation (both cameras + fusion) every
     ``--execute`` steps, blind physics steps in between (``IncomEnv.step(observe=False)``); the expert stands
     in for a policy."""
     import incom.envs as E
-    from incom.envs.experts import Expert
 
     env = E.make("pick", camera_size=args.camera_size)
     env.reset(seed=0)
-    expert, n, t0, c0 = Expert(env.unwrapped), 0, time.perf_counter(), time.process_time()
-    for _ in tqdm(range(args.steps), desc=f"execute {args.execute}"):
-        _, _, term, trunc, _ = env.step(expert.act(), observe=(n + 1) % args.execute == 0)
-        n += 1
-        if term or trunc:
-            env.reset(seed=n)
-            expert = Expert(env.unwrapped)
-    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
+    n, dt, cpu = expert_steps(env, args.steps, f"execute {args.execute}", every=args.execute)
     env.close()
     size = args.camera_size or 128
     return (f"| rollout, observe every {args.execute} steps, head+hand RGB-D {size}x{size} + fused points | "
