@@ -254,8 +254,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="ignore the policy's head actions, holding the head at its rest pose "
                         "(MS-HAB's protocol)")
     p.add_argument("--n-points", type=int, default=None, help="default: the policy config's")
-    # Measured on 2 cores (pick, 160 steps): 2 processes 1.13 vs 1 process 1.08 env steps/s, so 1 by default.
-    p.add_argument("--workers", type=int, default=1, help="parallel env processes (pays off on many cores)")
+    # 1 by default: one process is the simplest to debug; with blind steps 2 pay off on 2 cores (fast_loop.md)
+    p.add_argument("--workers", type=int, default=1,
+                   help="parallel env processes, each its own policy copy (2 on 2 cores: 1.36x faster)")
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     add_threads_argument(p)
     p.add_argument("--heldout", nargs="+", help="demo folders the policy never trained on: also report the "
