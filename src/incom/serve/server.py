@@ -126,9 +126,7 @@ class PolicyServer:
             actions = self.policy.predict_action_chunk(batch, generator=self._generator)
             actions = actions[0].float().cpu().numpy()
             infer_ms = (time.perf_counter() - t0) * 1e3
-        if not np.isfinite(actions).all():
-            raise RuntimeError("policy produced NaN/Inf actions")
-        return actions, infer_ms
+        return actions, infer_ms  # finite: Policy.predict_action_chunk raises NonFiniteActionError otherwise
 
     def prepare(self, history: ActionHistory, msg) -> tuple[dict | None, dict | None]:
         """Apply control fields; return (batch, None) to infer, or (None, reply) to answer at once."""
