@@ -18,13 +18,12 @@ export OMP_NUM_THREADS=1
 [ -d "$DEMOS" ] || $INCOM collect --task "$TASK" --episodes "$N_DEMOS" --out "$DEMOS" --workers 2
 [ -d "$HELDOUT" ] || $INCOM collect --task "$TASK" --episodes 10 --seed 10000 --out "$HELDOUT" --workers 2
 
-config_args() {  # the tiny preset before session 6 = paper_cond: no adaLN, 1 flow draw, 96 voxel tokens a level
+config_args() {  # a name for each measured variant of today's tiny preset (benchmarks/results/learning.md)
   case "$1" in
-    paper_cond) echo "--set adaln=false --set flow_samples=1 --set points.max_tokens=96" ;;  # c by cross-attention
-    ada4) echo "--set points.max_tokens=96" ;;  # + adaLN conditioning, 4 flow draws per observation
-    ada4_hist) echo "--set points.max_tokens=96 --set history_tokens=true" ;;  # + the raw history in c
-    ada4_tok32) echo "" ;;  # + 32 voxel tokens a level: today's tiny preset
-    ada4_tok32_lr1e-3) echo "--lr 1e-3" ;;
+    tiny) echo "" ;;  # the tiny preset as it is
+    intent_adaln) echo "--set intent_token=true" ;;  # adaLN vector = proprio + h_t (the preset before issue 20)
+    velocity) echo "--set flow_prediction=velocity" ;;  # the paper's v-prediction instead of x-prediction
+    no_pos) echo "--set token_positions=false" ;;  # perception tokens without their 3D position
     mlp) echo "--policy mlp" ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
@@ -36,7 +35,7 @@ train() {  # config seed
   [ -f "$run/checkpoints/$(printf step_%07d "$STEPS")/policy/config.json" ] && return 0
   # shellcheck disable=SC2046
   $INCOM train --data "$DEMOS" --preset tiny --out "$run" --steps "$STEPS" --batch-size 16 --lr 3e-4 --warmup 100 \
-    --save-every $((STEPS / 4)) --keep 10 --num-workers 0 --seed "$2" --set flow_temperature=0 $(config_args "$1") $resume \
+    --save-every $((STEPS / 4)) --keep 10 --num-workers 0 --seed "$2" $(config_args "$1") $resume \
     > "$run.log" 2>&1
 }
 
@@ -59,5 +58,7 @@ done
 
 curves=()
 for c in "${!groups[@]}"; do curves+=(--curve "$c=${groups[$c]}"); done
+# Success from the evaluation above (the last checkpoint of each run), held-out MSE from every checkpoint.
 $INCOM plot learning-curve "${curves[@]}" --heldout "$HELDOUT" --samples 256 \
-  --out "${PLOT:-docs/plots/learning_curve_$TASK.png}" --json "$OUT/learning_curve_$TASK.json"
+  --evals "eval/${TASK}_seed1.json" --out "${PLOT:-docs/plots/learning_curve_$TASK.png}" \
+  --json "$OUT/learning_curve_$TASK.json"

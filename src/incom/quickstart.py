@@ -4,10 +4,8 @@ Every stage is the public CLI command a user would type (printed before it runs)
 worked example. Re-running resumes: collection and training pick up where they stopped.
 Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps, batch 16, 2400 steps)
 because a few thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps; lr 1e-3 fitted
-the demos better and did worse in closed loop (benchmarks/results/learning.md). The policy samples with
-``flow_temperature=0`` (deterministic chunks): 7 successes in 30 episodes against 3 with the sampled noise,
-same three checkpoints and scenes (benchmarks/results/quickstart.md). ``--perturb`` (DART demos) is off:
-it did worse.
+the demos better and did worse in closed loop (benchmarks/results/learning.md). The flow sampler's temperature
+is the tiny preset's (``--flow-temperature`` overrides it). ``--perturb`` (DART demos) is off: it did worse.
 """
 
 from __future__ import annotations
@@ -32,8 +30,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int, default=2400, help="training steps")
     p.add_argument("--perturb", type=float, default=0.0,
                    help="collect --perturb: DART base bursts (0 = clean demos)")
-    p.add_argument("--flow-temperature", type=float, default=0.0,
-                   help="initial-noise scale of the flow sampler")
+    p.add_argument("--flow-temperature", type=float, default=None,
+                   help="initial-noise scale of the flow sampler (default: the tiny preset's)")
     p.add_argument("--batch-size", type=int, default=16)
     # 20, not 10: at a ~20 % success rate, 10 episodes would show 0 successes about one run in nine.
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes (one seed)")
@@ -61,8 +59,9 @@ def main(args) -> int:
                       "--workers", str(args.workers), "--perturb", str(args.perturb)], timings)
     train = ["train", "--data", str(demos), "--preset", "tiny", "--out", str(run), "--steps", str(args.steps),
              "--batch-size", str(args.batch_size), "--lr", "3e-4", "--warmup", "100",
-             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0",
-             "--set", f"flow_temperature={args.flow_temperature}"]
+             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0"]
+    if args.flow_temperature is not None:
+        train += ["--set", f"flow_temperature={args.flow_temperature}"]
     for item in args.set:
         train += ["--set", item]
     if (run / "checkpoints").exists():

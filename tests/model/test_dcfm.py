@@ -86,14 +86,18 @@ def test_euler_reaches_the_target_for_a_straight_flow():
     assert torch.allclose(out, target, atol=1e-5)
 
 
-def test_branch_loss_is_sum_of_branch_means_and_respects_mask():
+def test_flow_loss_weighs_every_element_equally_and_respects_mask():
+    """Eq. 7: one base element's error counts as much as one arm element's (11 arm dims, 2 base dims)."""
     pred, target = torch.zeros(1, 2, 13), torch.zeros(1, 2, 13)
-    target[0, 0, 11:] = 2.0  # base error 4 on every element of step 0
+    target[0, 0, 11:] = 2.0  # base error 4 on both base elements of step 0
     target[0, 1, :11] = 100.0  # huge arm error on a padded step
     mask = torch.tensor([[True, False]])
     loss, parts = branch_mse(pred, target, FETCH, mask)
-    assert parts["base"].item() == pytest.approx(4.0) and parts["arm"].item() == 0.0
-    assert loss.item() == pytest.approx(4.0)
+    assert parts["base"].item() == pytest.approx(2 * 4.0 / 13) and parts["arm"].item() == 0.0
+    assert loss.item() == pytest.approx(8.0 / 13)
+    arm_err = torch.zeros(1, 2, 13)
+    arm_err[0, 0, 0:2] = 2.0  # the same error on two arm elements instead
+    assert branch_mse(pred, arm_err, FETCH, mask)[0].item() == pytest.approx(loss.item())
 
 
 def test_cached_attention_equals_nn_multihead_attention():
@@ -257,3 +261,33 @@ def test_euler_plan_follows_weight_updates_and_skips_other_modes():
             assert other.euler_plan(other.prepare(cond, mask), 3, None) is None
         assert decoder(trend_token=False).euler_plan(dec.prepare(cond, mask), 3, None) is None
     assert dec.euler_plan(dec.prepare(cond, mask), 3, glob) is None  # autograd on: the generic path
+
+
+def test_exchange_is_real_cross_attention_over_the_other_branch():
+    """Each branch attends to the other's whole detached sequence: query/key sides learn, tokens differ."""
+    dec = decoder()
+    a, t, c, m = inputs()
+    dec(a, t, c, m).pow(2).sum().backward()
+    D_ = dec.dim
+    for blk in (*dec.base.blocks, *dec.arm.blocks):
+        assert blk.x_attn.in_proj_weight.grad[:2 * D_].abs().sum() > 0  # query and key projections
+        assert blk.n_x.weight.grad.abs().sum() > 0 and blk.n_kv.weight.grad.abs().sum() > 0
+    blk = dec.arm.blocks[0]
+    with torch.no_grad():
+        xb = torch.randn(B, TP + 1, D)
+        xa = torch.randn(B, TP + 1, D)
+        delta = blk.exchange(xa, xb) - xa
+    assert not torch.allclose(delta[:, 1:], delta[:, :1].expand_as(delta[:, 1:]), atol=1e-5)
+
+
+def test_mean_of_draws_is_the_mean_of_single_samples_from_the_same_noise():
+    dec = decoder().eval()
+    _, _, cond, mask = inputs()
+    k = 3
+    head = FlowHead(dec, FETCH, TP, steps=4, temperature=0.6, draws=k).eval()
+    single = FlowHead(dec, FETCH, TP, steps=4, temperature=0.6).eval()
+    mean = head.sample(cond, mask, generator=torch.Generator().manual_seed(1))
+    noise = 0.6 * torch.randn(B * k, TP, 13, generator=torch.Generator().manual_seed(1))
+    each = single.sample(cond.repeat_interleave(k, 0), mask.repeat_interleave(k, 0), noise=noise)
+    torch.testing.assert_close(mean, each.unflatten(0, (B, k)).mean(1), rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(mean, each[::k], atol=1e-4)  # a mean, not the first draw

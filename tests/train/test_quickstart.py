@@ -31,7 +31,7 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     assert [c[0] for c in calls] == ["collect", "train", "eval", "plot"]
     collect, train, evaluate = calls[:3]
     assert collect[collect.index("--perturb") + 1] == "0.0"
-    assert "flow_temperature=0.0" in train and "--resume" not in train
+    assert not any("flow_temperature" in a for a in train) and "--resume" not in train  # the preset's
     assert evaluate[evaluate.index("--episodes") + 1] == "20"
     assert "success 25% over 20 episodes" in capsys.readouterr().out
     (tmp_path / "run" / "checkpoints").mkdir(parents=True)  # an interrupted run is resumed, not restarted
@@ -40,6 +40,8 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     calls.clear()
     assert run(tmp_path, ["--set", "intent_token=false", "--set", "global_cond=true"]) == 0
     assert calls[1][-5:-1] == ["--set", "intent_token=false", "--set", "global_cond=true"]  # then --resume
+    calls.clear()
+    assert run(tmp_path, ["--flow-temperature", "0"]) == 0 and "flow_temperature=0.0" in calls[1]
 
 
 def test_failing_stage_is_named(tmp_path, monkeypatch):

@@ -2,9 +2,11 @@
 
 Two parallel transformer branches (base, arm), each with a learnable ``TrendToken``. Every block:
 self-attention in the branch, cross-attention to the conditioning c, then each branch's tokens cross-attend to
-the other branch's Trend Token with keys/values detached (stop-gradient), then an FFN. Variants for the
-ablations: ``shared`` (one decoder, one head), ``sequential`` (base first, arm conditioned on base's output),
-``unidirectional`` (exchange base -> arm only); ``stop_gradient`` and ``trend_token`` switches.
+the other branch's whole sequence (its Trend Token + its action tokens; "cross-attention is applied between
+the two branches"), keys/values detached (stop-gradient), then an FFN; ``trend_token=False`` drops the summary
+slot. Variants for the ablations: ``shared`` (one decoder, one head), ``sequential`` (base first, arm
+conditioned on base's output), ``unidirectional`` (exchange base -> arm only); ``stop_gradient`` and
+``trend_token`` switches.
 ``global_cond``: a (B, D) vector (InCoM passes the proprio embedding) is added to the flow-time embedding of
 every token, as diffusion_policy's global_cond; the paper only says "conditioned on c", we also keep it as
 a token of c.
@@ -132,10 +134,6 @@ class Branch(nn.Module):
         x = self.trend(x) if self.trend is not None else x
         return x + temb[:, None]
 
-    def summary(self, x: torch.Tensor) -> torch.Tensor:
-        """What the other branch reads: the Trend Token, or all action tokens when there is none."""
-        return x[:, :1] if self.trend is not None else x
-
     def actions(self, x: torch.Tensor) -> torch.Tensor:
         return x[:, 1:] if self.trend is not None else x
 
@@ -216,7 +214,7 @@ class DCFMDecoder(nn.Module):
         for bb, ab, kb, ka in zip(self.base.blocks, self.arm.blocks, kv_b, kv_a):
             mb, ma = bb.modulation(cvec), ab.modulation(cvec)
             xb, xa = bb.attend(xb, kb, mask, mb), ab.attend(xa, ka, mask, ma)
-            from_base, from_arm = self.base.summary(xb), self.arm.summary(xa)
+            from_base, from_arm = xb, xa  # the other branch's whole sequence, Trend Token first
             if self.stop_gradient:  # forward info only: no gradient from one branch's loss into the other
                 from_base, from_arm = from_base.detach(), from_arm.detach()
             new_xa = ab.exchange(xa, from_base)

@@ -4,9 +4,7 @@ Exact rewrites of ``DCFMDecoder.forward`` (equal up to float rounding; tested ag
 - the base and arm branches have the same shapes, so each block runs both as one batched product (their
   weights are stacked once and cached until a parameter changes);
 - the flow times are fixed by the step count, so the time MLP, the global MLP and every block's adaLN
-  modulation for all K steps come from one product per chunk;
-- the exchange attends to a single key (the other branch's Trend Token), whose softmax weight is exactly 1, so
-  its output is the value projection: the query side is never computed.
+  modulation for all K steps come from one product per chunk.
 Only mode ``dcfm`` with Trend Tokens takes this path; other decoders keep the generic per-step call.
 """
 
@@ -43,7 +41,8 @@ def _stack_block(bb, ab, D: int) -> dict:
         "n_cross": _norm([b.n_cross for b in pair]),
         "q_cross": _in_proj([b.cross_attn for b in pair], slice(D)),
         "o_cross": _linear([b.cross_attn.out_proj for b in pair]),
-        "n_kv": _norm([b.n_kv for b in pair]), "v_x": _in_proj([b.x_attn for b in pair], slice(2 * D, None)),
+        "n_x": _norm([b.n_x for b in pair]), "q_x": _in_proj([b.x_attn for b in pair], slice(D)),
+        "n_kv": _norm([b.n_kv for b in pair]), "kv_x": _in_proj([b.x_attn for b in pair], slice(D, None)),
         "o_x": _linear([b.x_attn.out_proj for b in pair]),
         "n_ff": _norm([b.n_ff for b in pair]), "ff1": _linear([b.ffn[0] for b in pair]),
         "ff2": _linear([b.ffn[2] for b in pair]),
@@ -133,8 +132,10 @@ class EulerPlan:
         q = _heads(_bmm(_ln(x, w["n_cross"], _shift_scale(m, 1)), w["q_cross"]), h)
         att = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=self.mask)
         x = x + _gate(m, 5, _bmm(_merge(att, S), w["o_cross"]))
-        other = _ln(x[:, :, :1].flip(0), w["n_kv"])  # each branch reads the other's Trend Token
-        x = x + _bmm(_bmm(other, w["v_x"]), w["o_x"])
+        q = _heads(_bmm(_ln(x, w["n_x"]), w["q_x"]), h)
+        k, v = _bmm(_ln(x.flip(0), w["n_kv"]), w["kv_x"]).chunk(2, dim=-1)  # each branch reads the other
+        att = F.scaled_dot_product_attention(q, _heads(k, h), _heads(v, h))
+        x = x + _bmm(_merge(att, S), w["o_x"])
         y = _bmm(F.gelu(_bmm(_ln(x, w["n_ff"], _shift_scale(m, 2)), w["ff1"])), w["ff2"])
         return x + _gate(m, 8, y)
 

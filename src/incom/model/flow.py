@@ -19,13 +19,13 @@ def flow_path(a0: torch.Tensor, a1: torch.Tensor, t: torch.Tensor) -> tuple[torc
 
 
 def branch_mse(pred: torch.Tensor, target: torch.Tensor, layout: ActionLayout, mask: torch.Tensor | None):
-    """Eq. 7's sum over {base, arm} of the squared error, each branch averaged over its valid elements."""
+    """Eq. 7, sum_k ||.||^2 over {base, arm}: every valid element weighs the same (one mean over all of
+    them, so it does not grow with Tp or the action size); ``parts``: each branch's share of the loss."""
     mask = torch.ones(pred.shape[:2], dtype=torch.bool, device=pred.device) if mask is None else mask
     w = mask.float()[..., None]
-    parts = {}
-    for name, idx in (("base", layout.base), ("arm", layout.arm)):
-        err = (pred[..., list(idx)] - target[..., list(idx)]).pow(2) * w
-        parts[name] = err.sum() / (w.sum() * len(idx)).clamp_min(1)
+    denom = (w.sum() * (len(layout.base) + len(layout.arm))).clamp_min(1)
+    parts = {name: ((pred[..., list(idx)] - target[..., list(idx)]).pow(2) * w).sum() / denom
+             for name, idx in (("base", layout.base), ("arm", layout.arm))}
     return parts["base"] + parts["arm"], parts
 
 
@@ -51,20 +51,21 @@ class FlowHead(nn.Module):
 
     ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate
     from the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
+    ``draws`` (inference): the chunk is the mean of that many samples of one conditioning (k decoder passes).
     """
 
     def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10,
-                 temperature: float = 1.0, prediction: str = "velocity", samples: int = 1):
+                 temperature: float = 1.0, prediction: str = "velocity", samples: int = 1, draws: int = 1):
         super().__init__()
         if temperature < 0:
             raise ValueError(f"flow temperature must be >= 0, got {temperature}")
-        if samples < 1:
-            raise ValueError(f"flow samples per observation must be >= 1, got {samples}")
+        if samples < 1 or draws < 1:
+            raise ValueError(f"flow samples and draws per observation must be >= 1, got {samples}, {draws}")
         if prediction not in PREDICTIONS:
             raise ValueError(f"flow prediction must be one of {PREDICTIONS}, got {prediction!r}")
         self.net, self.layout, self.horizon = net, layout, horizon
         self.steps, self.temperature = steps, temperature
-        self.prediction, self.samples = prediction, samples
+        self.prediction, self.samples, self.draws = prediction, samples, draws
 
     def loss(self, cond, cond_mask, actions, action_mask=None, generator=None, glob=None):
         k = self.samples
@@ -85,12 +86,17 @@ class FlowHead(nn.Module):
 
     @torch.no_grad()
     def sample(self, cond, cond_mask, generator=None, noise=None, glob=None):
-        """Euler from a0 ~ N(0, temperature² I) at t=0 to t=1 (``noise`` is used as given); the conditioning
-        is computed once by the caller."""
+        """Euler from a0 ~ N(0, temperature² I) at t=0 to t=1 (``noise`` is used as given, one draw); the
+        conditioning is computed once by the caller. With ``draws`` > 1 the mean of that many chunks."""
+        k = 1 if noise is not None else self.draws
+        if k > 1:
+            cond, cond_mask = cond.repeat_interleave(k, 0), cond_mask.repeat_interleave(k, 0)
+            glob = None if glob is None else glob.repeat_interleave(k, 0)
         B = cond.shape[0]
         a = noise if noise is not None else self.temperature * torch.randn(
             B, self.horizon, self.layout.dim, generator=generator, device=cond.device)
-        return self.integrate(self._velocity_net(cond, cond_mask, glob), a)
+        out = self.integrate(self._velocity_net(cond, cond_mask, glob), a)
+        return out.unflatten(0, (-1, k)).mean(1) if k > 1 else out
 
     def integrate(self, step, a: torch.Tensor) -> torch.Tensor:
         """K Euler steps from ``a`` with ``step(i, a_t)`` (what ``_velocity_net`` returns)."""

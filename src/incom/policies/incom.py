@@ -38,6 +38,8 @@ class PointsConfig(TypedConfig):
     channels: tuple[int, int, int] = ranged((32, 64, 128), lo=1)
     max_tokens: int | None = ranged(256, lo=1)
     use_rgb: bool = True
+    # Training: each sample's point subset redrawn each epoch, seeded by (index, epoch) so resume stays exact.
+    resample: bool = False
 
 
 @dataclass
@@ -46,6 +48,13 @@ class InComConfig(PolicyConfig):
     vision: VisionConfig = field(default_factory=VisionConfig)
     points: PointsConfig = field(default_factory=PointsConfig)
     fusion: str = "darm"
+    # Fused voxel tokens carry their base-frame 3D position (the shared PositionEncoder) into c: the sparse
+    # CNN is translation-equivariant, so without it no token says where it is. The paper is silent on
+    # positions in c; DSPv2, whose fusion DARM replaces, adds them. Q-Former queries have no place: none.
+    token_positions: bool = True
+    # Training only: DrQ random shift of each view by up to this many pixels (depth and principal point move
+    # with it); 0 = off. Inference never shifts.
+    image_shift: int = ranged(0, lo=0)
     darm: DARMConfig = field(default_factory=DARMConfig)
     qformer_queries: int = ranged(32, lo=1)
     scale_weights: str = "intent"
@@ -73,6 +82,7 @@ class InComConfig(PolicyConfig):
     # Inference only: scale of the flow sampler's initial noise (FlowHead); 0 = deterministic chunks. 1 (plain
     # flow-matching sampling; the paper says nothing else) by default; the CPU quick start uses 0.
     flow_temperature: float = ranged(1.0, lo=0)
+    flow_draws: int = ranged(1, lo=1)  # inference only: the chunk is the mean of this many flow samples
     # What DCFM outputs: the paper's velocity, or the clean chunk (x-prediction; FlowHead docstring).
     flow_prediction: str = "velocity"
     lambda_scale: float = ranged(1.0, lo=0)
@@ -104,9 +114,11 @@ class InComConfig(PolicyConfig):
 PRESETS = {
     # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to
     # preserve), levels = layers 2/3/4, 128-d model. Deviations for learning in a CPU budget
-    # (benchmarks/results/learning.md): adaLN conditioning of DCFM on proprio + intent, 4 flow draws per
-    # encoded observation, 32 voxel tokens a level.
+    # (benchmarks/results/learning.md): adaLN conditioning of DCFM on the proprio alone (h_t still sets the
+    # scale weights; with h_t in it the policy copies its action history), 4 flow draws per encoded
+    # observation, x-prediction, sampling at temperature 0.6, 32 voxel tokens a level.
     "tiny": {"dim": 128, "decoder_heads": 4, "proprio_dim": 37, "adaln": True, "flow_samples": 4,
+             "intent_token": False, "flow_prediction": "sample", "flow_temperature": 0.6,
              "vision": VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4),
                                     image_size=84, finetune="full"),
              "points": PointsConfig(channels=(16, 32, 64), max_tokens=32, voxel_size=0.06)},
@@ -156,7 +168,7 @@ class InComPolicy(Policy):
                               stop_gradient=c.stop_gradient, trend_token=c.trend_token,
                               global_cond=c.global_cond, adaln=c.adaln)
             self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature,
-                                 c.flow_prediction, c.flow_samples)
+                                 c.flow_prediction, c.flow_samples, c.flow_draws)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
@@ -195,7 +207,7 @@ class InComPolicy(Policy):
             if w[:, k].abs().sum() == 0:  # single_scale drops levels entirely rather than feeding zeros
                 continue
             # Scaled by 3·w_k so that uniform weights leave the features unchanged.
-            tokens.append((level.feats + self.level_embed[k]) * (3 * w[:, k, None, None]))
+            tokens.append((self._placed(level) + self.level_embed[k]) * (3 * w[:, k, None, None]))
             masks.append(level.mask)
         dims = self.config.proprio_dims
         proprio = self.proprio_in(norm["proprio"] if dims is None else norm["proprio"][:, list(dims)])
@@ -209,6 +221,12 @@ class InComPolicy(Policy):
         glob = self._global_vector(proprio, h)
         return {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
                 "attn": attn}
+
+    def _placed(self, level: TokenSet) -> torch.Tensor:
+        """A fused level's features, plus its voxels' position encodings with ``token_positions``."""
+        if not (self.config.token_positions and self.config.fusion == "darm"):
+            return level.feats
+        return level.feats + self.fusion.pos_encoder(level.pos) * level.mask[..., None]
 
     def _global_vector(self, proprio: torch.Tensor, h: torch.Tensor) -> torch.Tensor | None:
         """What DCFM reads besides c: adaLN's proprio (+ h_t unless ``intent_token=False``), global_cond's
@@ -230,6 +248,9 @@ class InComPolicy(Policy):
     def forward(self, batch: Batch, generator: torch.Generator | None = None) -> tuple[torch.Tensor, dict]:
         batch = self.prepare_batch(batch, train=True)
         c = self.config
+        if c.image_shift and self.training:
+            from incom.data.augment import random_shift  # incom.data pulls in h5py; policies load without it
+            batch = random_shift(batch, c.image_shift, generator)
         norm = self._normalized(batch)
         enc = self.encode(batch, norm)
         target = self.normalizer.normalize_action(batch["actions"].float())
