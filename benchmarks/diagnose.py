@@ -6,6 +6,14 @@
   rollouts closed-loop episodes on given env seeds (e.g. the policy's own demo seeds), success, base summary
   ood      closed loop on one env seed: at each re-plan the largest |normalised proprio|, head/torso actions
   drift    from eval JSONs (untrimmed) and demos: per episode, the largest sum of |head/torso action| in it
+  onset    teacher-forced around each held-out demo's arm onset: predicted vs expert |arm|, with the true
+           action history and with its arm joints zeroed (as if the arm had not started); issue 20's proxy
+  onset-eval  from eval JSONs: per episode the closed-loop arm onset step (and its place in the executed
+           chunk) and success, against the demos' onset steps
+
+|arm| is the mean over the 7 arm joints (Fetch arm_0..arm_6, not the gripper, head or torso) of |action| in
+the env's action units (what the h5 demos hold and env.step takes, before the policy's normaliser); the onset
+is the first step where it exceeds --threshold (0.3).
 
 Commands used (1 thread each; ood and drift in session 5):
   python benchmarks/diagnose.py replay --demo /work/exp/demos/close/HabLiteClose-v0_seed001000.h5
@@ -14,6 +22,9 @@ Commands used (1 thread each; ood and drift in session 5):
   python benchmarks/diagnose.py rollouts --policy <policy dir> --env-seeds 1000 1001 1002 1003 1004 1005
   python benchmarks/diagnose.py ood --policy <policy dir> --env-seed 1 --steps 24
   python benchmarks/diagnose.py drift --evals /work/exp/s4/eval_*.json --demos runs/quickstart/demos
+  python benchmarks/diagnose.py onset --policy RUN/checkpoints/step_0001200/policy \
+      --data runs/demos/close_heldout
+  python benchmarks/diagnose.py onset-eval --evals RUN/eval/close_seed1.json --demos runs/demos/close_heldout
 """
 
 from __future__ import annotations
@@ -29,6 +40,11 @@ from incom.data.maniskill_h5 import ManiSkillH5Dataset
 from incom.policies.base import Policy
 
 POINT_KEYS = ("point_cloud", "point_rgb", "point_mask")  # subsampled at random: compared by their mean only
+# Mean |arm joint action|: the scripted `close` expert's small pre-reach adjustments peak at 0.12 (at step 1
+# and a few steps before the reach), its reach starts at ~0.99: 0.3 finds the reach, 0.1 the blips.
+ARM_THRESHOLD = 0.3
+OFFSETS = range(-2, 13)  # steps around the demo's arm onset the probe predicts at
+SUMMARY_OFFSETS = range(7)
 
 
 def replay(args) -> None:
@@ -130,6 +146,134 @@ def drift(args) -> None:
     print(f"{args.demos}: {len(demos)} demos, max {max(demos):.2f}")
 
 
+def arm_joints(names) -> list[int]:
+    """The arm joints' dims (Fetch: 0:7); ``layout.arm`` would add the gripper, head and torso."""
+    dims = [i for i, n in enumerate(names) if n.startswith("arm_")]
+    if not dims:
+        raise ValueError(f"action layout {list(names)} has no arm_* joints (the onset probe is for Fetch)")
+    return dims
+
+
+def arm_magnitude(actions, dims) -> np.ndarray:
+    """(T,) mean |action| over the arm joints at each step of a (T, A) action array."""
+    return np.abs(np.asarray(actions, np.float64)[:, dims]).mean(1)
+
+
+def onset_step(actions, dims, threshold: float = ARM_THRESHOLD) -> int | None:
+    """The first step whose mean |arm joint action| exceeds ``threshold``; None when the arm never does."""
+    above = np.flatnonzero(arm_magnitude(actions, dims) > threshold)
+    return int(above[0]) if above.size else None
+
+
+def chunk_position(step: int, replans) -> int:
+    """1-based place of ``step``'s action in the chunk it was executed from (re-plans at ``replans``)."""
+    return step - max(r for r in replans if r <= step) + 1
+
+
+def _demo_actions(folder):
+    """Every episode's (T, A) actions in a demo folder, in file order."""
+    import h5py
+
+    from incom.data.maniskill_h5 import find_h5_files
+    for path in find_h5_files([folder]):
+        with h5py.File(path) as f:
+            keys = sorted((k for k in f if k.startswith("traj_")), key=lambda k: int(k[5:]))
+            yield from (f[k]["actions"][:] for k in keys)
+
+
+def _arm_zeroed(obs: dict, dims) -> dict:
+    """The batch with its action history's arm joints at 0 in raw units, as if the arm had not moved."""
+    hist = obs["action_history"].clone()
+    hist[..., dims] = 0.0
+    return dict(obs, action_history=hist)
+
+
+def _predicted_arm(policy, obs: dict, dims, seed: int) -> np.ndarray:
+    """Mean |arm| of the first action of each predicted chunk; the same noise for a given seed."""
+    chunk = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(seed))
+    return arm_magnitude(chunk[:, 0].numpy(), dims)
+
+
+def _probe_demo(policy, ds, e: int, start: int, dims) -> dict[int, tuple[float, float, float]]:
+    """{offset: (expert, pred true history, pred arm-zeroed history)} around one demo's arm onset."""
+    from torch.utils.data import default_collate
+    length = ds.episodes[e].length
+    offsets = [k for k in OFFSETS if 0 <= start + k < length]
+    samples = [ds[int(ds.index.starts[e]) + start + k] for k in offsets]
+    obs = {k: v for k, v in default_collate(samples).items() if k in OBS_KEYS}
+    expert = arm_magnitude(torch.stack([s["actions"][0] for s in samples]).numpy(), dims)
+    true, zeroed = (_predicted_arm(policy, o, dims, seed=e) for o in (obs, _arm_zeroed(obs, dims)))
+    return {k: (expert[i], true[i], zeroed[i]) for i, k in enumerate(offsets)}
+
+
+def onset(args) -> None:
+    import h5py
+
+    from incom.data import make_dataset
+    policy = Policy.load(args.policy, overrides=args.overrides).eval()
+    dims = arm_joints(policy.layout.names)
+    ds = make_dataset([args.data], policy.config)
+    if not isinstance(ds, ManiSkillH5Dataset):  # the probe reads each demo's actions from its h5 file
+        raise ValueError(f"{args.data}: the onset probe reads ManiSkill h5 demos")  # noqa: TRY004
+    rows, starts = {k: [] for k in OFFSETS}, []
+    for e, ep in enumerate(ds.episodes):
+        with h5py.File(ds.files[ep.file]) as f:
+            start = onset_step(f[ep.key]["actions"][:], dims, args.threshold)
+        if start is None:
+            continue  # the arm never moves in this demo: no onset to probe
+        starts.append(start)
+        for k, figures in _probe_demo(policy, ds, e, start, dims).items():
+            rows[k].append(figures)
+    if not starts:
+        raise ValueError(f"{args.data}: no demo's arm exceeds |arm| {args.threshold}")
+    _print_onset_table(args, rows, starts)
+
+
+def _print_onset_table(args, rows: dict, starts: list[int]) -> None:
+    mean = {k: np.mean(v, axis=0) for k, v in rows.items() if v}
+    print(f"{args.policy} on {args.data}: {len(starts)} demos, expert arm onset (|arm| > {args.threshold}) "
+          f"at steps {min(starts)}-{max(starts)}, median {np.median(starts):.0f}")
+    print("offset  demos  expert  pred(true hist)  pred(arm-zeroed hist)")
+    for k, (exp, true, zeroed) in mean.items():
+        print(f"{k:+6d}  {len(rows[k]):5d}  {exp:6.3f}  {true:15.3f}  {zeroed:21.3f}")
+    exp, true, zeroed = np.mean([mean[k] for k in SUMMARY_OFFSETS if k in mean], axis=0)
+    half = next((k for k, m in mean.items() if k >= 0 and m[2] > m[0] / 2), None)
+    print(f"summary: mean |arm| over offsets {SUMMARY_OFFSETS[0]}..{SUMMARY_OFFSETS[-1]}: expert {exp:.3f}, "
+          f"true hist {true:.3f}, arm-zeroed hist {zeroed:.3f}; arm-zeroed > expert/2 first at offset "
+          f"{'never' if half is None else f'{half:+d}'}")
+
+
+def _episode_onset(e: dict, dims, threshold: float) -> int | None:
+    """One eval episode's closed-loop arm onset, printed with its place in the executed chunk and success."""
+    o = onset_step(np.array(e["actions"]), dims, threshold)
+    where = ("" if o is None or not e["replan_steps"]  # temporal ensembling re-plans every step: no chunks
+             else f" (action {chunk_position(o, e['replan_steps'])} of its chunk)")
+    print(f"  env seed {e['env_seed']}: arm onset {'never' if o is None else o}{where}, "
+          f"success {e['success']}")
+    return o
+
+
+def onset_eval(args) -> None:
+    from pathlib import Path
+
+    from incom.layout import FETCH
+    dims = arm_joints(FETCH.names)  # eval JSONs do not name their layout; every HabLite task is Fetch
+    demos = [onset_step(a, dims, args.threshold) for a in _demo_actions(args.demos)]
+    demos = [s for s in demos if s is not None]
+    if not demos:
+        raise ValueError(f"{args.demos}: no demo's arm exceeds |arm| {args.threshold}")
+    lo, hi = min(demos), max(demos)
+    print(f"{args.demos}: {len(demos)} demos, arm onset (|arm| > {args.threshold}) at steps {lo}-{hi}, "
+          f"median {np.median(demos):.0f}")
+    for path in args.evals:
+        eps = json.loads(Path(path).read_text())["episodes"]
+        print(f"{path}:")
+        onsets = [o for o in (_episode_onset(e, dims, args.threshold) for e in eps) if o is not None]
+        median = f"median onset {np.median(onsets):.0f}" if onsets else "no onset"
+        print(f"  {median}, {sum(lo <= o <= hi for o in onsets)}/{len(eps)} within the demos' range, "
+              f"success {sum(e['success'] for e in eps)}/{len(eps)}")
+
+
 def main() -> None:
     from incom.config import parse_overrides
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -140,14 +284,20 @@ def main() -> None:
     d = sub.add_parser("drift")
     d.add_argument("--evals", nargs="+", required=True)
     d.add_argument("--demos", required=True)
-    for name in ("teacher", "heldout", "rollouts", "ood"):
+    o = sub.add_parser("onset-eval")
+    o.add_argument("--evals", nargs="+", required=True)
+    o.add_argument("--demos", required=True)
+    o.add_argument("--threshold", type=float, default=ARM_THRESHOLD)
+    for name in ("teacher", "heldout", "rollouts", "ood", "onset"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)
         q.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
         if name == "teacher":
             q.add_argument("--demo", required=True)
-        if name == "heldout":
+        if name in ("heldout", "onset"):
             q.add_argument("--data", required=True)
+        if name == "onset":
+            q.add_argument("--threshold", type=float, default=ARM_THRESHOLD)
         if name == "rollouts":
             q.add_argument("--env-seeds", type=int, nargs="+", required=True)
         if name == "ood":
@@ -160,7 +310,7 @@ def main() -> None:
     args.overrides = parse_overrides(getattr(args, "set", []))
     torch.set_num_threads(1)
     {"replay": replay, "teacher": teacher, "heldout": heldout, "rollouts": rollouts, "ood": ood,
-     "drift": drift}[args.cmd](args)
+     "drift": drift, "onset": onset, "onset-eval": onset_eval}[args.cmd](args)
 
 
 if __name__ == "__main__":

@@ -6,9 +6,9 @@
   patches, a 3×5 grid of heat maps over the image with white hollow circles at the query centres (App.
   "Visualization Analysis of Feature Receptive Field and Multi-scale Spatial Attention").
 - ``success``: grouped bar chart of mean ± std success rate per (method, task).
-- ``learning-curve``: held-out action MSE (and success rate) of every checkpoint against training samples
-  seen, per label the mean over its runs (training seeds) with a min-max band and each run as a thin line
-  (``incom.curve`` measures and caches the figures).
+- ``learning-curve``: against training samples seen, success at each evaluated checkpoint (``incom eval``
+  JSONs in the runs: successes/episodes over a label's runs, binomial bar) and, beside it, the held-out action
+  MSE of every checkpoint (mean over runs, min-max band, each run a thin line); ``incom.curve`` gathers them.
 
 ``success`` reads ``incom eval`` result JSONs (``task``, ``policy``, ``mean``, ``std``, optional ``run``) and
 tables JSONs (e.g. ``benchmarks/results/tables.json``) of this schema, rates as fractions in [0, 1]::
@@ -300,37 +300,65 @@ def plot_success(paths, out, note: str = "") -> Path:
 
 # --- learning curve -----------------------------------------------------------------------------------------
 
-def plot_learning_curve(result: dict, out, note: str = "") -> Path:
-    """Plot an ``incom.curve.learning_curves`` result: MSE (left) and, when measured, success (right)."""
-    panels = [("mse", "held-out action MSE (normalised)", 1.0)]
-    if result.get("eval"):
-        panels.append(("success", "success rate (%)", 100.0))
-    plt = _pyplot()
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.4 * len(panels), 4.2), squeeze=False)
-    for ax, (key, ylabel, scale) in zip(axes[0], panels):
-        for i, (label, curve) in enumerate(result["curves"].items()):
-            for run in curve["runs"]:
-                rows = run["checkpoints"]
-                ax.plot([r["samples_seen"] for r in rows], [scale * r[key] for r in rows], color=f"C{i}",
-                        lw=0.7, alpha=0.45)
-            x = [m["samples_seen"] for m in curve["mean"]]
-            lo, hi = ([scale * m[key][k] for m in curve["mean"]] for k in ("min", "max"))
-            ax.fill_between(x, lo, hi, color=f"C{i}", alpha=0.15, lw=0)
-            ax.plot(x, [scale * m[key]["mean"] for m in curve["mean"]], color=f"C{i}", lw=2, marker="o", ms=3,
+def _success_panel(ax, result: dict) -> None:
+    """Success (%) per label: pooled successes/episodes with its binomial bar; each run's rate as a dot."""
+    for i, (label, curve) in enumerate(result["curves"].items()):
+        for run in curve["runs"]:
+            pts = run["evals"]
+            ax.plot([p["samples_seen"] for p in pts], [100 * p["successes"] / p["episodes"] for p in pts],
+                    ".", color=f"C{i}", alpha=0.45)
+        pts = curve["success"]
+        if not pts:
+            continue
+        x, rate = [p["samples_seen"] for p in pts], np.array([100 * p["rate"] for p in pts])
+        bar = [rate - [100 * p["lo"] for p in pts], [100 * p["hi"] for p in pts] - rate]
+        ax.errorbar(x, rate, yerr=bar, color=f"C{i}", lw=2, marker="o", ms=4, capsize=4,
                     label=f"{label} ({len(curve['runs'])} run{'s' if len(curve['runs']) > 1 else ''})")
+        for p, y in zip(pts, rate):
+            ax.annotate(f"{p['successes']}/{p['episodes']}", (p["samples_seen"], y), xytext=(5, 4),
+                        textcoords="offset points", fontsize=7, color=f"C{i}")
+    seeds = sorted({s for c in result["curves"].values() for r in c["runs"] for p in r["evals"]
+                    for s in p["eval_seeds"]})
+    if not seeds:
+        ax.text(0.5, 0.5, f"no evaluations (RUN/{result['evals']})", ha="center", transform=ax.transAxes)
+    ax.set(ylabel="success rate (%)", ylim=(-2, 102))
+    ax.set_title(f"{result.get('task') or '-'}, evaluation seed(s) {seeds}: successes/episodes pooled over "
+                 "runs\n(dots: each run), bar ±1 s.e. (Wilson)", fontsize=9)
+
+
+def _mse_panel(ax, result: dict) -> None:
+    """Held-out MSE per label: mean over runs, min-max band, each run a thin line."""
+    for i, (label, curve) in enumerate(result["curves"].items()):
+        for run in curve["runs"]:
+            rows = run["checkpoints"]
+            ax.plot([r["samples_seen"] for r in rows], [r["mse"] for r in rows], color=f"C{i}", lw=0.7,
+                    alpha=0.45)
+        x = [m["samples_seen"] for m in curve["mean"]]
+        lo, hi = ([m["mse"][k] for m in curve["mean"]] for k in ("min", "max"))
+        ax.fill_between(x, lo, hi, color=f"C{i}", alpha=0.15, lw=0)
+        ax.plot(x, [m["mse"]["mean"] for m in curve["mean"]], color=f"C{i}", lw=2, marker="o", ms=3,
+                label=label)
+    ax.set_yscale("log")  # MSE falls by orders of magnitude over training
+    ax.set(ylabel="held-out action MSE (normalised, teacher-forced)")
+    ax.set_title(f"held-out {result['heldout']}, {result['samples']} windows\nmean over runs, min-max band, "
+                 "thin lines = runs", fontsize=9)
+
+
+def plot_learning_curve(result: dict, out, note: str = "") -> Path:
+    """Plot an ``incom.curve.learning_curves`` result: success with its binomial bar (left), MSE (right)."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(12.8, 4.6), sharex=True, constrained_layout=True)
+    _success_panel(axes[0], result)
+    _mse_panel(axes[1], result)
+    for ax in axes:
         # Checkpoints are spaced evenly in steps but the interesting early part is short: log samples.
         ax.set_xscale("log")
-        ax.set(xlabel="training samples seen (step × batch size)", ylabel=ylabel)
+        ax.margins(x=0.08)  # the last checkpoint, often the only evaluated one, off the frame
+        ax.set(xlabel="training samples seen (step × batch size)")
         ax.grid(alpha=0.3, which="both")
-        ax.legend(fontsize=8)
-    axes[0, 0].set_yscale("log")  # MSE falls by orders of magnitude over training
-    axes[0, 0].set_title(f"held-out {result['heldout']}, {result['samples']} windows", fontsize=9)
-    if result.get("eval"):
-        ev = result["eval"]
-        axes[0, 1].set(ylim=(-2, 102))
-        axes[0, 1].set_title(f"{ev['task']}: {ev['episodes']} episodes, seed {ev['seed']}, "
-                             f"execute {ev['execute']}", fontsize=9)
-    fig.suptitle(f"learning curve: mean over runs, min-max band, thin lines = runs{note}", fontsize=10)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=8)
+    fig.suptitle(f"learning curve{note}", fontsize=10)
     return _save(fig, out)
 
 
@@ -349,6 +377,7 @@ def curves_arg(specs: list[str]) -> dict[str, list[Path]]:
 # --- CLI ----------------------------------------------------------------------------------------------------
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from incom.curve import EVALS
     sub = p.add_subparsers(dest="plot", required=True)
     s = sub.add_parser("scale-weights", help="w_S, w_M, w_D over one eval episode, base/arm motion shaded")
     s.add_argument("--eval", required=True, help="an `incom eval` result JSON of an InCoM run")
@@ -368,17 +397,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     c = sub.add_parser("success", help="bar chart of mean ± std success per (method, task)")
     c.add_argument("--results", nargs="+", required=True, help="eval result JSONs and/or tables JSONs")
     c.add_argument("--out", default="success.png")
-    lc = sub.add_parser("learning-curve", help="held-out MSE (and success) of each checkpoint against "
-                        "training samples; train the runs with a large --keep")
+    lc = sub.add_parser("learning-curve", help="success of the evaluated checkpoints (incom eval JSONs) and "
+                        "held-out MSE of each checkpoint against training samples; train with a large --keep")
     lc.add_argument("--curve", action="append", required=True, metavar="LABEL=RUN[,RUN...]",
                     help="one curve: runs of one config (training seeds) under one label; repeatable")
     lc.add_argument("--heldout", required=True, help="held-out demo folder (never trained on)")
     lc.add_argument("--samples", type=int, default=128, help="held-out windows per checkpoint")
-    lc.add_argument("--task", help="also roll out each checkpoint on this task (simulator) for success")
-    lc.add_argument("--episodes", type=int, default=20, help="rollouts per checkpoint with --task")
-    lc.add_argument("--seed", type=int, default=0, help="evaluation seed with --task")
-    lc.add_argument("--execute", type=int, default=4, help="actions run per chunk before re-planning")
-    lc.add_argument("--workers", type=int, default=1, help="parallel env processes with --task")
+    lc.add_argument("--evals", default=EVALS, help="glob inside each run of the `incom eval` result JSONs "
+                    "that give success (e.g. 'eval/close_seed1.json'); one task, one setting per checkpoint")
     lc.add_argument("--device", default=None, help="default: cuda when available, else cpu")
     lc.add_argument("--out", default="learning_curve.png")
     lc.add_argument("--json", help="figures JSON (default: --out with .json)")
@@ -397,9 +423,8 @@ def main(args: argparse.Namespace) -> int:
         plot_success(args.results, args.out, args.title_note)
     else:
         from incom.curve import learning_curves
-        result = learning_curves(curves_arg(args.curve), args.heldout, samples=args.samples, task=args.task,
-                                 episodes=args.episodes, seed=args.seed, execute=args.execute,
-                                 workers=args.workers, device=args.device)
+        result = learning_curves(curves_arg(args.curve), args.heldout, samples=args.samples, evals=args.evals,
+                                 device=args.device)
         js = Path(args.json) if args.json else Path(args.out).with_suffix(".json")
         js.parent.mkdir(parents=True, exist_ok=True)
         js.write_text(json.dumps(result, indent=1))

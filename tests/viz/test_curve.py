@@ -1,5 +1,5 @@
-"""``incom plot learning-curve`` on fake runs of real tiny InCoM checkpoints and a synthetic h5 held-out
-folder."""
+"""``incom plot learning-curve`` on fake runs of real tiny InCoM checkpoints, a synthetic h5 held-out folder
+and fake ``incom eval`` result JSONs."""
 
 import importlib.util
 import json
@@ -13,7 +13,6 @@ import numpy as np
 import pytest
 import torch
 
-import incom.evaluate
 import incom.heldout
 from incom import cli, curve
 from incom.checkpoint import POLICY_DIR, save_checkpoint
@@ -71,9 +70,10 @@ def test_cli_json_png_and_figures(tree, tmp_path):
     img = plt.imread(out)
     assert img.ndim == 3 and img[..., :3].std() > 0.01
     result = json.loads(js.read_text())
-    assert result["samples"] == 4 and result["eval"] is None and result["heldout"] == str(tree / "heldout")
+    assert result["samples"] == 4 and result["task"] is None and result["heldout"] == str(tree / "heldout")
     runs = result["curves"]["incom"]["runs"]
     assert [r["run"] for r in runs] == [str(tree / "a"), str(tree / "b")]
+    assert all(r["evals"] == [] for r in runs) and result["curves"]["incom"]["success"] == []
     for run in runs:
         assert [(c["step"], c["samples_seen"]) for c in run["checkpoints"]] == [(s, s * BATCH) for s in STEPS]
         assert all(math.isfinite(c[k]) for c in run["checkpoints"] for k in ("mse", "mse_base", "mse_arm"))
@@ -110,34 +110,74 @@ def test_cache_reused_then_redone_when_samples_change(tree, monkeypatch):
     assert [c["mse"] for c in third["curves"]["incom"]["runs"][0]["checkpoints"]] == [1.0, 1.0]
 
 
-def test_success_with_fake_evaluate(tree, monkeypatch, tmp_path):
-    calls = []
+def _eval_json(run: Path, name: str, step: int, successes: int, *, episodes: int = 20, seed: int = 1,
+               overrides=None, task: str = "close") -> Path:
+    """An ``incom eval`` result of the run's checkpoint ``step``: the first ``successes`` episodes succeed."""
+    eps = [{"seed": seed, "episode": i, "env_seed": seed * 100000 + i, "success": i < successes}
+           for i in range(episodes)]
+    path = run / "eval" / name
+    path.parent.mkdir(exist_ok=True)
+    policy_dir = run / "checkpoints" / f"step_{step:07d}" / POLICY_DIR
+    path.write_text(json.dumps({"task": task, "policy": "incom", "overrides": overrides or {},
+                                "episodes": eps, "policy_dir": str(policy_dir)}))
+    return path
 
-    def fake_evaluate(policy, task, **kw):
-        calls.append((task, kw))
-        return {"task": task, "mean": 0.25 * len(calls), "std": 0.0, "seeds": {str(kw["seeds"][0]): 0.25}}
 
-    monkeypatch.setattr(incom.evaluate, "evaluate", fake_evaluate)
+def test_success_from_eval_jsons(tree, tmp_path):
+    _eval_json(tree / "a", "close_seed1.json", 5, 3)
+    _eval_json(tree / "a", "close_seed2.json", 5, 1, seed=2)  # another evaluation seed of the same checkpoint
+    _eval_json(tree / "a", "early.json", 2, 0)
+    _eval_json(tree / "b", "close_seed1.json", 5, 6)
     out = tmp_path / "lc.png"
-    assert cli.main(["plot", "learning-curve", "--curve", f"incom={tree / 'a'}", "--heldout",
-                     str(tree / "heldout"), "--samples", "2", "--task", "close", "--episodes", "3", "--seed",
-                     "7", "--device", "cpu", "--out", str(out)]) == 0
-    assert len(calls) == 2 and calls[0][0] == "close"
-    assert {k: calls[0][1][k] for k in ("seeds", "episodes", "execute")} == {"seeds": (7,), "episodes": 3,
-                                                                             "execute": 4}
-    assert calls[0][1]["policy_dir"] == tree / "a" / "checkpoints" / "step_0000002" / POLICY_DIR
+    assert cli.main(["plot", "learning-curve", "--curve", f"incom={tree / 'a'},{tree / 'b'}", "--heldout",
+                     str(tree / "heldout"), "--samples", "2", "--device", "cpu", "--out", str(out)]) == 0
     result = json.loads(out.with_suffix(".json").read_text())
-    assert result["eval"] == {"task": "close", "episodes": 3, "seed": 7, "execute": 4}
-    assert [c["success"] for c in result["curves"]["incom"]["runs"][0]["checkpoints"]] == [0.25, 0.5]
-    assert result["curves"]["incom"]["mean"][1]["success"]["mean"] == 0.5
+    assert result["task"] == "close" and result["evals"] == curve.EVALS
+    a = result["curves"]["incom"]["runs"][0]["evals"]
+    assert [(p["step"], p["samples_seen"], p["successes"], p["episodes"], p["eval_seeds"]) for p in a] == [
+        (2, 2 * BATCH, 0, 20, [1]), (5, 5 * BATCH, 4, 40, [1, 2])]
+    pooled = result["curves"]["incom"]["success"]
+    assert [(p["samples_seen"], p["runs"], p["successes"], p["episodes"]) for p in pooled] == [
+        (2 * BATCH, 1, 0, 20), (5 * BATCH, 2, 10, 60)]
+    assert pooled[1]["rate"] == pytest.approx(10 / 60)
+    assert (pooled[1]["lo"], pooled[1]["hi"]) == pytest.approx(curve.wilson(10, 60))
+    assert len(result["curves"]["incom"]["mean"]) == len(STEPS)  # MSE at every checkpoint all the same
     assert plt.imread(out).shape[1] > 1.5 * plt.imread(out).shape[0]  # two panels side by side
 
-    again = curve.learning_curves(_curves(tree, "a"), tree / "heldout", samples=2, task="close", episodes=3,
-                                  seed=7, device="cpu")
-    assert len(calls) == 2 and again["curves"] == result["curves"]
-    curve.learning_curves(_curves(tree, "a"), tree / "heldout", samples=2, task="close", episodes=4, seed=7,
-                          device="cpu")
-    assert len(calls) == 4  # other eval settings: rolled out again (the held-out part stays cached)
+    only = curve.learning_curves(_curves(tree, "a"), tree / "heldout", samples=2,
+                                 evals="eval/close_seed1.json", device="cpu")
+    assert [(p["step"], p["successes"]) for p in only["curves"]["incom"]["runs"][0]["evals"]] == [(5, 3)]
+
+
+def test_wilson_interval():
+    lo, hi = curve.wilson(0, 20)
+    assert lo == 0.0 and hi == pytest.approx(0.05 / 1.05)  # not zero-width at 0/n
+    assert curve.wilson(20, 20) == pytest.approx((1 - hi, 1.0))
+    lo, hi = curve.wilson(5000, 10000)
+    assert (lo, hi) == pytest.approx((0.495, 0.505), abs=1e-4)  # large n: p ± sqrt(p (1 - p) / n)
+
+
+def test_eval_jsons_that_cannot_be_pooled(tree):
+    _eval_json(tree / "a", "t0.json", 5, 3)
+    _eval_json(tree / "a", "t06.json", 5, 4, overrides={"flow_temperature": 0.6})
+    with pytest.raises(ValueError, match="differ in task, execute or overrides"):
+        curve.eval_points(tree / "a")
+    assert curve.eval_points(tree / "a", "eval/t06.json")[0]["successes"] == 4
+    _eval_json(tree / "a", "again.json", 2, 3)
+    _eval_json(tree / "a", "again2.json", 2, 3)
+    with pytest.raises(ValueError, match="repeat env seeds"):
+        curve.eval_points(tree / "a", "eval/again*.json")
+    _eval_json(tree / "b", "t0.json", 5, 1, task="pick")
+    with pytest.raises(ValueError, match="several tasks"):
+        curve.learning_curves({"x": [tree / "a", tree / "b"]}, tree / "heldout", evals="eval/t0.json")
+    (tree / "b" / "eval" / "bad.json").write_text(json.dumps({"task": "close", "episodes": [],
+                                                              "policy_dir": "x"}))
+    with pytest.raises(ValueError, match=re.escape(f"{tree / 'b' / 'eval' / 'bad.json'}: not an `incom")):
+        curve.eval_points(tree / "b", "eval/bad.json")
+    path = _eval_json(tree / "b", "plain.json", 5, 1)
+    path.write_text(path.read_text().replace("step_0000005/", ""))
+    with pytest.raises(ValueError, match="is not a checkpoint's policy"):
+        curve.eval_points(tree / "b", "eval/plain.json")
 
 
 def test_bad_inputs_name_the_path(tree):
