@@ -35,7 +35,7 @@ train() {  # config seed
   [ -f "$run/checkpoints/$(printf step_%07d "$STEPS")/policy/config.json" ] && return 0
   # shellcheck disable=SC2046
   $INCOM train --data "$DEMOS" --preset tiny --out "$run" --steps "$STEPS" --batch-size 16 --lr 3e-4 --warmup 100 \
-    --save-every $((STEPS / 4)) --keep 10 --num-workers 0 --seed "$2" $(config_args "$1") $resume \
+    --save-every $((STEPS / 4)) --keep 10 --num-workers 0 --threads 1 --seed "$2" $(config_args "$1") $resume \
     > "$run.log" 2>&1
 }
 

@@ -76,12 +76,22 @@ CASES = {
                            "--device cuda"),
     "eval --device gpu": (["eval", "--run", "{r}/policy", "--task", "close", "--device", "gpu"],
                           "--device gpu: not a torch device"),
+    "eval missing --heldout folder": (["eval", "--run", "{r}/policy", "--task", "close", "--device", "cpu",
+                                       "--episodes", "1", "--seeds", "0", "--heldout", NOPE], NOPE),
+    "eval text file as --heldout": (["eval", "--run", "{r}/policy", "--task", "close", "--device", "cpu",
+                                     "--episodes", "1", "--seeds", "0", "--heldout", "{r}/notes.txt"],
+                                    "{r}/notes.txt: cannot open as HDF5"),
+    "eval --heldout-samples 0": (["eval", "--run", "{r}/policy", "--task", "close", "--device", "cpu",
+                                  "--heldout", "{r}/lerobot", "--heldout-samples", "0"],
+                                 "--heldout-samples must be >= 1"),
     "serve --device cuda": (["serve", "--run", "{r}/policy", "--device", "cuda"], "--device cuda"),
     "serve missing run": (["serve", "--run", NOPE, "--device", "cpu"], NOPE),
     "serve port in use": (["serve", "--run", "{r}/policy", "--device", "cpu", "--port", "{port}"],
                           "{port}): address already in use"),
     "serve port out of range": (["serve", "--run", "{r}/policy", "--device", "cpu", "--port", "70000"],
-                                "serve: error: bind(): port must be 0-65535"),
+                                "serve: error: --port must be 0-65535 (0: any free port), got 70000"),
+    "serve negative port": (["serve", "--run", "{r}/policy", "--device", "cpu", "--port", "-1"],
+                            "--port must be 0-65535"),
     "bench latency --device cuda": (["bench", "latency", "--device", "cuda"], "--device cuda"),
     "bench unknown policy": (["bench", "train-step", "--policy", "nopol"], "unknown policy 'nopol'"),
     "bench missing --data": (["bench", "train-step", "--policy", "mlp", "--data", NOPE], NOPE),
@@ -131,6 +141,24 @@ def test_device_check_runs_before_the_command(monkeypatch, files, capsys):
     argv = ["eval", "--run", str(files / "policy"), "--task", "close", "--device", "cuda:0"]
     code, err = run_cli(argv, capsys)
     assert code == 1 and "use --device cpu" in err
+
+
+# (argv, module attribute the command reaches only after its arguments are checked)
+CHECKED_FIRST = {
+    "eval --heldout": (["eval", "--run", "{r}/policy", "--task", "close", "--device", "cpu",
+                        "--heldout", NOPE], "incom.evaluate.evaluate"),
+    "serve --port": (["serve", "--run", "{r}/policy", "--device", "cpu", "--port", "70000"],
+                     "incom.serve.server.Policy.load"),
+}
+
+
+@pytest.mark.parametrize("name", CHECKED_FIRST)
+def test_bad_argument_fails_before_the_work(name, files, monkeypatch, capsys):
+    """A bad --heldout fails before the rollouts and a bad --port before the model loads, not at the end."""
+    argv, work = CHECKED_FIRST[name]
+    monkeypatch.setattr(work, lambda *a, **k: pytest.fail(f"{work} ran"))
+    code, err = run_cli([a.format(r=files) for a in argv], capsys)
+    assert code == 1 and argv[-1].format(r=files) in err.splitlines()[-1], err
 
 
 @pytest.mark.parametrize("argv", [["--debug", "plot", "success", "--results", "{r}/nope.json"],

@@ -237,6 +237,15 @@ def markdown_table(result: dict) -> str:
     return f"Success rate (%), `{result.get('command', '')}`\n\n" + "\n".join(rows) + "\n"
 
 
+def _heldout_dataset(folders: list[str], config):
+    """The --heldout demos as a dataset, read before any rollout so a bad folder fails in seconds."""
+    from incom.data import make_dataset
+    data = make_dataset([Path(d) for d in folders], config)
+    if len(data) == 0:
+        raise ValueError(f"--heldout {' '.join(folders)}: these demos hold no samples")
+    return data
+
+
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--run", required=True, help="run dir (newest checkpoint), checkpoint dir or policy dir")
     p.add_argument("--task", required=True)
@@ -272,10 +281,13 @@ def main(args: argparse.Namespace) -> int:
     from incom.policies.base import Policy
     if args.episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {args.episodes}")
+    if args.heldout_samples < 1:
+        raise ValueError(f"--heldout-samples must be >= 1, got {args.heldout_samples}")
     threads = set_threads(args.threads)
     policy_dir = latest_policy_dir(args.run)
     overrides = parse_overrides(args.set)
     policy = Policy.load(policy_dir, map_location=args.device, overrides=overrides)
+    heldout = _heldout_dataset(args.heldout, policy.config) if args.heldout else None  # before the rollouts
     result = evaluate(policy, args.task, seeds=args.seeds, episodes=args.episodes, execute=args.execute,
                       max_steps=args.max_steps, temporal_ensemble=args.temporal_ensemble,
                       video_dir=Path(args.video) if args.video else None, n_points=args.n_points,
@@ -283,11 +295,10 @@ def main(args: argparse.Namespace) -> int:
                       stop_at_success=args.stop_at_success, stationary_head=args.stationary_head,
                       threads=threads)
     result.update(run=str(args.run), policy_dir=str(policy_dir), command=shlex.join(sys.argv))
-    if args.heldout:
-        from incom.data import make_dataset
+    if heldout is not None:
         from incom.heldout import heldout_error
-        data = make_dataset([Path(d) for d in args.heldout], policy.config)
-        result["heldout"] = heldout_error(policy, data, samples=args.heldout_samples) | {"data": args.heldout}
+        mse = heldout_error(policy, heldout, samples=args.heldout_samples)
+        result["heldout"] = mse | {"data": args.heldout}
         print(f"held-out action MSE {result['heldout']['mse']:.4f} "
               f"(base {result['heldout']['mse_base']:.4f}, arm {result['heldout']['mse_arm']:.4f})")
     out = Path(args.out) if args.out else Path(args.run) / "eval" / f"{args.task}.json"

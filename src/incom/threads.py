@@ -38,8 +38,17 @@ def idle_cores(window_s: float = 0.3) -> float | None:
     return (os.cpu_count() or 1) * (after[1] - before[1]) / (after[0] - before[0])
 
 
+def env_threads() -> int | None:
+    """``OMP_NUM_THREADS`` when it is a positive integer: a user who exported it chose the count."""
+    value = os.environ.get("OMP_NUM_THREADS", "").strip()
+    return int(value) if value.isdigit() and int(value) >= 1 else None
+
+
 def auto_threads() -> int:
-    """The idle cores, rounded to the nearest whole core, between 1 and the usable cores."""
+    """``OMP_NUM_THREADS`` if set, else the idle cores rounded to the nearest whole core, between 1 and the
+    usable cores."""
+    if env_threads() is not None:
+        return env_threads()
     n, idle = usable_cores(), idle_cores()
     return n if idle is None else max(1, min(n, math.floor(idle + 0.5)))
 
@@ -56,4 +65,5 @@ def set_threads(requested: int | None = None) -> int:
 
 def add_threads_argument(p) -> None:
     p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: the cores idle at start-up, at least 1)")
+                   help="torch CPU threads (default: $OMP_NUM_THREADS, else the cores idle at start-up, "
+                   "at least 1)")

@@ -14,7 +14,7 @@ def test_sinkhorn_marginals_with_masks():
     cost = torch.rand(2, 6, 5)
     rows = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
     cols = torch.tensor([[True] * 5, [True] * 3 + [False] * 2])
-    plan = sinkhorn(cost, rows, cols, eps=0.1, iters=200)
+    plan, _ = sinkhorn(cost, rows, cols, eps=0.1, iters=200, tol=1e-6)
     for b in range(2):
         n, m = int(rows[b].sum()), int(cols[b].sum())
         assert torch.allclose(plan[b].sum(1)[:n], torch.full((n,), 1 / n), atol=1e-5)
@@ -26,7 +26,7 @@ def test_sinkhorn_small_eps_finds_the_assignment():
     perm = torch.tensor([2, 0, 3, 1])
     cost = torch.ones(1, 4, 4)
     cost[0, torch.arange(4), perm] = 0.0
-    plan = sinkhorn(cost, eps=0.02, iters=50)
+    plan, _ = sinkhorn(cost, eps=0.02, iters=50)
     assert torch.equal(plan[0].argmax(1), perm)
 
 

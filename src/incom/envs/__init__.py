@@ -7,10 +7,24 @@ installed. Both go through :class:`incom.envs.wrapper.IncomEnv`.
 
 from __future__ import annotations
 
+import logging
+
 TASKS = ("pick", "place", "open", "close")
 GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0",
            "close": "HabLiteClose-v0"}
 MAX_EPISODE_STEPS = 200
+# ManiSkill's logger (its name ends in a space) and the line it logs at every RecordEpisode when mani_skill
+# came from a wheel: about mani_skill's install, nothing a user can act on, once per collected episode.
+MANI_SKILL_LOGGER = "mani_skill "
+NOT_INSTALLED_WITH_GIT = "mani_skill is not installed with git"
+
+
+def _drop_not_installed_with_git(record: logging.LogRecord) -> bool:
+    return not record.getMessage().startswith(NOT_INSTALLED_WITH_GIT)
+
+
+# On the logger itself, which getLogger creates before mani_skill is imported: its other warnings still show.
+logging.getLogger(MANI_SKILL_LOGGER).addFilter(_drop_not_installed_with_git)
 
 
 def resolve_task(task: str) -> str:

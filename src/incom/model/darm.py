@@ -15,7 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from incom.config import TypedConfig, ranged
-from incom.model.sinkhorn import sinkhorn
+from incom.model.sinkhorn import MIN_EPS, sinkhorn
 from incom.model.tokens import TokenSet
 
 
@@ -23,8 +23,11 @@ from incom.model.tokens import TokenSet
 class DARMConfig(TypedConfig):
     refine_hidden: int = ranged(8, lo=1)
     # C = 1 - softmax(A_geo) lies in [0, 1]; eps 0.05 keeps a peaked prior peaked
-    sinkhorn_eps: float = ranged(0.05, lo=0, lo_open=True)
-    sinkhorn_iters: int = ranged(20, lo=1)
+    sinkhorn_eps: float = ranged(0.05, lo=MIN_EPS)
+    # iterate until every voxel's row mass is within 0.1 % of its share (peaked 512 x 512 maps: ~400-700
+    # iterations, flat ones: a few); the cap bounds a step's cost, the error reached is logged
+    sinkhorn_tol: float = ranged(1e-3, lo=0)
+    sinkhorn_iters: int = ranged(1000, lo=1)
     geometric_regulariser: bool = True
 
 
@@ -68,6 +71,7 @@ class DARMLevel(nn.Module):
 
     def forward(self, pts: TokenSet, pe3d: torch.Tensor, patches: TokenSet, pe2d: torch.Tensor,
                 with_loss: bool = True):
+        """(fused tokens, attention, (L_align, Sinkhorn marginal error) or None)."""
         a_geo, a_sem = self.affinities(pts, pe3d, patches, pe2d)
         logits = self.refine(a_geo, a_sem)
         attn = masked_softmax(logits, patches.mask)
@@ -75,39 +79,46 @@ class DARMLevel(nn.Module):
         x = self.norm2(x + self.ffn(x))
         fused = TokenSet(x * pts.mask[..., None], pts.pos, pts.mask)
         wants = with_loss and self.cfg.geometric_regulariser
-        loss = self.align_loss(a_geo, a_sem, pts.mask, patches.mask) if wants else None
-        return fused, attn, loss
+        align = self.align_loss(a_geo, a_sem, pts.mask, patches.mask) if wants else None
+        return fused, attn, align
 
-    def align_loss(self, a_geo, a_sem, row_mask, col_mask) -> torch.Tensor:
+    def align_loss(self, a_geo, a_sem, row_mask, col_mask) -> tuple[torch.Tensor, torch.Tensor]:
+        """KL(P_sem || sg(T*)) and the marginal error the Sinkhorn prior T* reached."""
         with torch.no_grad():  # sg(T*): the geometric prior is a target only
             cost = 1 - masked_softmax(a_geo, col_mask)
-            plan = sinkhorn(cost, row_mask, col_mask, self.cfg.sinkhorn_eps, self.cfg.sinkhorn_iters)
+            c = self.cfg
+            plan, err = sinkhorn(cost, row_mask, col_mask, c.sinkhorn_eps, c.sinkhorn_iters, c.sinkhorn_tol)
             target = plan / plan.sum(-1, keepdim=True).clamp_min(1e-12)
         p_sem = masked_softmax(a_sem, col_mask)
-        return kl_rows(p_sem, target, row_mask)
+        return kl_rows(p_sem, target, row_mask), err
 
 
 class DARM(nn.Module):
-    """All levels; positions of voxels and patches go through one shared positional encoder."""
+    """All levels; positions of voxels and patches go through one shared positional encoder.
+
+    ``sinkhorn_err``: after a forward with L_align, the largest Sinkhorn marginal error over its levels
+    (a 0-d tensor, for the training logs; None otherwise), kept off the return value that callers unpack."""
 
     def __init__(self, dim: int, cfg: DARMConfig, pos_encoder: nn.Module, num_levels: int = 3):
         super().__init__()
         self.pos_encoder = pos_encoder
         self.levels = nn.ModuleList(DARMLevel(dim, cfg) for _ in range(num_levels))
+        self.sinkhorn_err: torch.Tensor | None = None
 
     def forward(self, pts_levels: list[TokenSet], patch_levels: list[TokenSet], with_losses: bool = True):
         """``with_losses=False`` (inference) skips L_align's Sinkhorn prior, which only training reads."""
-        fused, attns, losses, pe = [], [], [], {}
+        fused, attns, aligns, pe = [], [], [], {}
         for level, pts, patches in zip(self.levels, pts_levels, patch_levels):
             if id(patches.pos) not in pe:  # levels usually share one patch-position tensor: encode it once
                 pe[id(patches.pos)] = self.pos_encoder(patches.pos)
-            f, a, loss = level(pts, self.pos_encoder(pts.pos), patches, pe[id(patches.pos)], with_losses)
+            f, a, align = level(pts, self.pos_encoder(pts.pos), patches, pe[id(patches.pos)], with_losses)
             fused.append(f)
             attns.append(a)
-            if loss is not None:
-                losses.append(loss)
-        align = torch.stack(losses).mean() if losses else None
-        return fused, align, attns
+            if align is not None:
+                aligns.append(align)
+        loss = torch.stack([kl for kl, _ in aligns]).mean() if aligns else None
+        self.sinkhorn_err = torch.stack([err for _, err in aligns]).amax() if aligns else None
+        return fused, loss, attns
 
 
 __all__ = ["DARM", "DARMConfig", "DARMLevel", "kl_rows", "masked_softmax"]

@@ -31,6 +31,8 @@ class VisionConfig(TypedConfig):
     levels: tuple[int, int, int] = ranged((2, 4, 6), lo=0)
     pretrained_path: str | None = None  # local folder of facebook/dinov2-base; None = random init
     finetune: str = "lora"  # lora (rsLoRA, paper) | full | frozen
+    # incom train refuses lora/frozen without pretrained_path (adapters on noise) unless this says it is meant
+    random_init: bool = False
     lora_r: int = ranged(16, lo=1)
     lora_alpha: int = ranged(16, lo=1)
     lora_dropout: float = ranged(0.1, lo=0, hi=1)

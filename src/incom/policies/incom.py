@@ -269,6 +269,7 @@ class InComPolicy(Policy):
         if enc["align"] is not None:
             total = total + c.lambda_align * enc["align"]
             logs["loss/align"] = enc["align"].detach()
+            logs["align/sinkhorn_err"] = self.fusion.sinkhorn_err
         logs["loss/total"] = total.detach()
         logs["w_t"] = enc["w"].detach()
         return total, logs

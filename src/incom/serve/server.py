@@ -293,6 +293,8 @@ def add_arguments(p) -> None:
 
 
 def main(args) -> int:
+    if not 0 <= args.port <= 65535:  # checked before the model loads, not at bind time
+        raise ValueError(f"--port must be 0-65535 (0: any free port), got {args.port}")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     log.info("torch threads: %d", set_threads(args.threads))
     policy_dir = resolve_policy_dir(args.run)
