@@ -31,7 +31,7 @@ from incom.checkpoint import (
     save_checkpoint,
     set_rng_state,
 )
-from incom.config import parse_overrides
+from incom.config import parse_overrides, replace
 from incom.threads import add_threads_argument, set_threads
 
 PAPER_WARMUP = 1000
@@ -43,16 +43,17 @@ SCALE_NAMES = ("w_S", "w_M", "w_D")
 
 class ResumableBatchSampler(Sampler):
     """Endless batches of indices: epoch ``e`` is a permutation drawn from ``(seed, e)``, global step ``k``
-    takes slice ``k mod batches_per_epoch`` of it, and each process its own part: the position is the step."""
+    takes slice ``k mod batches_per_epoch`` of it, and each process its own part: the position is the step.
+    ``epochs=True`` yields ``(index, e)`` items, so the dataset can redraw a sample's points each epoch."""
 
     def __init__(self, n: int, batch_size: int, seed: int, start_step: int = 0, rank: int = 0,
-                 world: int = 1):
+                 world: int = 1, epochs: bool = False):
         if batch_size % world:
             raise ValueError(f"--batch-size {batch_size} is not divisible by the {world} processes")
         if n < batch_size:
             raise ValueError(f"dataset has {n} samples, fewer than --batch-size {batch_size}")
         self.n, self.batch_size, self.seed, self.start_step = n, batch_size, seed, start_step
-        self.rank, self.world = rank, world
+        self.rank, self.world, self.epochs = rank, world, epochs
         self.per_epoch = n // batch_size  # drop the ragged tail so every step sees a full batch
 
     def batch_at(self, step: int) -> list[int]:
@@ -60,7 +61,8 @@ class ResumableBatchSampler(Sampler):
         g = torch.Generator().manual_seed(self.seed * 1_000_003 + epoch)
         order = torch.randperm(self.n, generator=g)[i * self.batch_size:(i + 1) * self.batch_size]
         part = self.batch_size // self.world
-        return order[self.rank * part:(self.rank + 1) * part].tolist()
+        mine = order[self.rank * part:(self.rank + 1) * part].tolist()
+        return [(i, epoch) for i in mine] if self.epochs else mine
 
     def __iter__(self):
         step = self.start_step
@@ -97,7 +99,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup", type=int, default=PAPER_WARMUP)
     p.add_argument("--grad-clip", type=float, default=1.0, help="max gradient norm; 0 disables")
     p.add_argument("--ema", type=float, default=None,
-                   help="EMA decay (e.g. 0.999); saved weights are the EMA")
+                   help="EMA max decay (e.g. 0.999), warmed up as diffusion_policy's; saved weights are EMA")
     p.add_argument("--save-every", type=int, default=5000)
     p.add_argument("--keep", type=int, default=3, help="keep the newest K checkpoints")
     p.add_argument("--log-every", type=int, default=10)
@@ -142,11 +144,25 @@ def _same_setting(key: str, old, new) -> bool:
 
 
 def _build_policy(args, ckpt: Path | None):
-    from incom.policies import make_policy
+    from incom.policies import make_policy, policy_class
     from incom.policies.base import Policy
     if ckpt is not None:
-        return Policy.load(ckpt / "policy")
-    return make_policy(args.policy, args.preset, **parse_overrides(args.set))
+        return Policy.load(ckpt / "policy")  # weights come from the checkpoint: no backbone check
+    overrides = parse_overrides(args.set)
+    _refuse_random_backbone(replace(policy_class(args.policy).preset_config(args.preset), **overrides))
+    return make_policy(args.policy, args.preset, **overrides)
+
+
+def _refuse_random_backbone(config) -> None:
+    """Checked on the config before the (88 M-parameter) policy is built: a lora/frozen DINOv2 without
+    pretrained weights trains adapters on a random backbone, so it needs ``vision.random_init=true``."""
+    vision = getattr(config, "vision", None)
+    weightless = getattr(vision, "finetune", None) in ("lora", "frozen") and not vision.pretrained_path
+    if weightless and not vision.random_init:
+        raise ValueError(f"vision.finetune={vision.finetune} needs the DINOv2 weights: run `huggingface-cli "
+                         "download facebook/dinov2-base --local-dir weights/dinov2-base` and pass --set "
+                         "vision.pretrained_path=weights/dinov2-base (or --set vision.random_init=true to "
+                         "train on a random backbone on purpose)")
 
 
 def _match_dataset(policy, dataset, args, acc):
@@ -165,8 +181,6 @@ def _match_dataset(policy, dataset, args, acc):
 
 def _build_dataset(args, config):
     from incom import data
-    if not args.data:
-        raise ValueError("incom train: --data DIR [DIR ...] is required")
     dataset = data.make_dataset([Path(d) for d in args.data], config)
     if not hasattr(dataset, "stats"):
         raise ValueError(f"dataset from {args.data} has no .stats() for normalisation")
@@ -231,13 +245,34 @@ class _Run:
         return self.ema.module
 
 
+EMA_INV_GAMMA, EMA_POWER = 1.0, 0.75  # diffusion_policy's EMAModel defaults
+
+
+def _ema_decay(updates: int, max_decay: float) -> float:
+    """diffusion_policy's EMAModel warm-up for the update after ``updates`` earlier ones: 0 for the first two,
+    then min(max_decay, 1 - (1 + (updates - 1) / inv_gamma) ** -power)."""
+    step = updates - 1
+    if step <= 0:
+        return 0.0
+    return min(max_decay, 1.0 - (1.0 + step / EMA_INV_GAMMA) ** -EMA_POWER)
+
+
+def _warmup_ema_fn(max_decay: float):
+    @torch.no_grad()
+    def update(ema_params: list, live_params: list, n_averaged: torch.Tensor) -> None:
+        # n_averaged is an AveragedModel buffer, so the warm-up step count comes back from the checkpoint.
+        torch._foreach_lerp_(ema_params, live_params, 1.0 - _ema_decay(int(n_averaged), max_decay))
+    return update
+
+
 def _make_ema(policy, decay: float | None):
+    """EMA up to ``decay`` with diffusion_policy's warm-up (inv_gamma 1, power 0.75), not a constant decay."""
     if decay is None:
         return None
     if not 0.0 < decay < 1.0:
         raise ValueError(f"--ema must be in (0, 1), got {decay}")
-    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-    return AveragedModel(policy, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=False)
+    from torch.optim.swa_utils import AveragedModel
+    return AveragedModel(policy, multi_avg_fn=_warmup_ema_fn(decay), use_buffers=False)
 
 
 def _write_train_config(args, out: Path) -> None:
@@ -253,6 +288,8 @@ def main(args: argparse.Namespace) -> int:
     from accelerate.utils import set_seed
     args = _resolve_resume(args)
     out = Path(args.out)
+    if not args.data:
+        raise ValueError("incom train: --data DIR [DIR ...] is required")
     if not args.resume and list_checkpoints(out):
         raise ValueError(f"{out} already has checkpoints; pass --resume or choose a new --out")
     for flag in ("steps", "save_every", "batch_size", "log_every", "keep"):
@@ -286,8 +323,10 @@ def main(args: argparse.Namespace) -> int:
     if acc.is_main_process:
         out.mkdir(parents=True, exist_ok=True)
         _write_train_config(args, out)
+    # The epoch travels with each index (not as dataset state), so DataLoader workers and resume both see it.
+    resample = getattr(getattr(policy.config, "points", None), "resample", False)
     sampler = ResumableBatchSampler(len(dataset), args.batch_size, args.seed, start, acc.process_index,
-                                    acc.num_processes)
+                                    acc.num_processes, epochs=resample)
     # A private generator keeps DataLoader's worker-seed draw off the global RNG that resume restores.
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers,
                         pin_memory=acc.device.type == "cuda",

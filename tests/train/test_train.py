@@ -13,7 +13,7 @@ from safetensors.torch import load_file
 
 from incom import checkpoint as ck
 from incom.cli import main as cli_main
-from incom.train import ResumableBatchSampler, build_scheduler
+from incom.train import ResumableBatchSampler, _ema_decay, _make_ema, build_scheduler
 
 RUNNER = Path(__file__).parent / "train_runner.py"
 TINY = ["--policy", "test_mlp", "--preset", "tiny", "--batch-size", "4", "--num-workers", "0"]
@@ -125,6 +125,43 @@ def test_multitask_folders_pool_stats(tmp_path, fakes):
     assert torch.allclose(saved["normalizer.proprio_mean"], pooled, atol=1e-5)
 
 
+def test_ema_decay_warms_up_like_diffusion_policy():
+    # diffusion_policy's EMAModel.get_decay(k) with update_after_step=0, inv_gamma=1, power=0.75.
+    expect = [0.0, 0.0, 1 - 2 ** -0.75, 1 - 3 ** -0.75]
+    assert [_ema_decay(k, 0.9999) for k in range(4)] == pytest.approx(expect)
+    assert _ema_decay(10_000, 0.9999) == pytest.approx(1 - 10_000 ** -0.75)
+    assert _ema_decay(10_000, 0.9) == 0.9  # capped at --ema
+
+
+def _ema_after(values: list[float], decay: float = 0.9, ema=None):
+    live = torch.nn.Linear(1, 1, bias=False)
+    ema = ema if ema is not None else _make_ema(live, decay)
+    for v in values:
+        live.weight.data.fill_(v)
+        ema.update_parameters(live)
+    return ema
+
+
+def _ema_weight(values: list[float]) -> float:
+    return _ema_after(values).module.weight.detach().item()
+
+
+def test_ema_follows_live_weights_early_and_averages_late():
+    assert _ema_weight([5.0, 7.0]) == 7.0  # decay 0 for the first two updates
+    assert _ema_weight([5.0, 7.0, 9.0]) == pytest.approx(7 + 2 * 2 ** -0.75)  # decay 1 - 2^-0.75
+    assert _ema_weight([0.0] * 200 + [1.0]) == pytest.approx(0.1)  # warm-up over: constant decay 0.9
+
+
+def test_ema_warmup_resumes_from_trainer_state(tmp_path):
+    values = [float(v) for v in range(1, 9)]
+    straight = _ema_after(values)
+    ck.save_trainer_state({"ema": _ema_after(values[:3]).state_dict()}, tmp_path / ck.STATE_FILE)
+    resumed = _make_ema(torch.nn.Linear(1, 1, bias=False), 0.9)
+    resumed.load_state_dict(ck.load_trainer_state(tmp_path)["ema"])
+    assert int(resumed.n_averaged) == 3  # the warm-up step count travels with the EMA state
+    assert torch.equal(_ema_after(values[3:], ema=resumed).module.weight, straight.module.weight)
+
+
 def _train(out: Path, data: Path, *extra: str, wait: bool = True):
     env = dict(os.environ, OMP_NUM_THREADS="1", CUDA_VISIBLE_DEVICES="")
     cmd = [sys.executable, str(RUNNER), "train", "--data", str(data), "--out", str(out), "--steps", "12",
@@ -168,6 +205,7 @@ def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path, fakes):
     for key in ema_a:
         assert torch.equal(ema_a[key], ema_b[key]), key
     assert not torch.equal(ema_a["net.0.weight"], raw_a["net.0.weight"])  # EMA really is a different average
+    assert int(ck.load_trainer_state(ck.latest_checkpoint(killed))["ema"]["n_averaged"]) == 12
 
 
 def test_policy_takes_proprio_size_from_data_and_rejects_wrong_action_size():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -10,6 +11,20 @@ from torch.utils.data import ConcatDataset, Dataset
 from incom.data.maniskill_h5 import ManiSkillH5Dataset, find_h5_files
 from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs
 from incom.data.stats import load_stats, save_stats
+from incom.data.windows import split_item
+
+
+class EpochConcatDataset(ConcatDataset):
+    """``ConcatDataset`` that also takes ``(index, epoch)`` items and hands the epoch to the part."""
+
+    def __getitem__(self, item):
+        index, epoch = split_item(item)
+        if epoch is None:
+            return super().__getitem__(index)
+        if not 0 <= index < len(self):
+            raise IndexError(f"sample index {index} out of range for {len(self)} samples")
+        part = bisect.bisect_right(self.cumulative_sizes, index)
+        return self.datasets[part][(index - (self.cumulative_sizes[part - 1] if part else 0), epoch)]
 
 
 def _is_lerobot(path: Path) -> bool:
@@ -37,7 +52,7 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
     if lerobot:
         from incom.data.lerobot_v3 import LeRobotDataset  # another format's reader: import only when used
         parts = [LeRobotDataset(p, **kwargs) for p in paths]
-        return parts[0] if len(parts) == 1 else ConcatDataset(parts)
+        return parts[0] if len(parts) == 1 else EpochConcatDataset(parts)
     return ManiSkillH5Dataset(find_h5_files(paths), **kwargs)
 
 

@@ -34,9 +34,9 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
-from incom.data.obs import depth_to_metres
+from incom.data.obs import depth_to_metres, subset_generator
 from incom.data.stats import RunningStats, check_finite
-from incom.data.windows import EpisodeIndex, split_window, window_bounds
+from incom.data.windows import EpisodeIndex, split_item, split_window, window_bounds
 from incom.geometry import fuse_views
 
 IMAGE_PREFIX, DEPTH_PREFIX = "observation.images.", "observation.depth."
@@ -271,12 +271,10 @@ class LeRobotDataset(Dataset):
         return depth_to_metres(np.asarray(self._frames[e][key][t]).reshape(self._shape(key)[-2:]))
 
     # ------------------------------------------------------------------ samples
-    def _generator(self, index: int) -> torch.Generator:
-        seed = np.random.SeedSequence([self.seed, index]).generate_state(1, np.uint64)[0]
-        return torch.Generator().manual_seed(int(seed))
-
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
-        e, t = self.index.locate(int(index))
+    def __getitem__(self, item: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        """Sample ``item``, or for ``(index, epoch)`` sample ``index`` with that epoch's point subset."""
+        index, epoch = split_item(item)
+        e, t = self.index.locate(index)
         frames = self._frames[e]
         sample = {"proprio": frames[STATE][t]}
         if self.cameras:
@@ -291,7 +289,8 @@ class LeRobotDataset(Dataset):
             sample.update({k: v.numpy() for k, v in fuse_views(
                 torch.from_numpy(sample["depth"]), torch.from_numpy(sample["intrinsics"]),
                 torch.from_numpy(sample["cam_to_base"]), self.n_points,
-                rgb=torch.from_numpy(sample["images"]), generator=self._generator(int(index))).items()})
+                rgb=torch.from_numpy(sample["images"]),
+                generator=subset_generator(self.seed, index, epoch)).items()})
         L = len(frames[ACTION])
         lo, hi = window_bounds(t, L, self.history, self.horizon)
         sample.update(split_window(frames[ACTION][lo:hi], t, L, self.history, self.horizon, pad=self.pad))

@@ -28,9 +28,9 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged
+from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged, resample_points, subset_generator
 from incom.data.stats import RunningStats, check_finite, load_stats, save_stats
-from incom.data.windows import PAD_MODES, EpisodeIndex, split_window, window_bounds
+from incom.data.windows import PAD_MODES, EpisodeIndex, split_item, split_window, window_bounds
 
 # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
 ROOT_STATE = "env_states/articulations/fetch"
@@ -152,7 +152,8 @@ class ManiSkillH5Dataset(Dataset):
     workers). The robot root pose (for cam_to_base) comes from the recorded env_states, else
     ``default_root_pose`` ((7,) p+wxyz), else REPLICACAD_FETCH_ROOT for MS-HAB env ids (``*Subtask*``,
     ``SequentialTask``), else identity. ``success_only`` keeps episodes whose sidecar ``success`` (else last
-    h5 ``success`` value) is true. Point subsets are deterministic per (seed, index). ``cache_mb`` bounds each
+    h5 ``success`` value) is true. Point subsets are deterministic per (seed, index), or per (seed, index,
+    epoch) for an ``(index, epoch)`` item (redrawn from the cached sample's depth). ``cache_mb`` bounds each
     process's cache of decoded gzip chunk blocks (RecordEpisode's images are gzip chunks of ~26 frames; a
     block serves its neighbours). The 2 GiB default holds ~80 decoded 128² two-camera demos: random sampling
     then inflates each chunk once (``benchmarks/cache_speed.py`` on 30 demos: 2.4 ms/sample warm vs 31 ms with
@@ -355,20 +356,23 @@ class ManiSkillH5Dataset(Dataset):
             node[leaf] = self._blocks.row((ep.file, ep.key, name), d, rows, t)
         return raw
 
-    def _generator(self, index: int) -> torch.Generator:
-        seed = np.random.SeedSequence([self.seed, index]).generate_state(1, np.uint64)[0]
-        return torch.Generator().manual_seed(int(seed))
+    def __getitem__(self, item: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        """Sample ``item``, or for ``(index, epoch)`` sample ``index`` with that epoch's point subset."""
+        index, epoch = split_item(item)
+        out = self._sample(index)
+        if epoch is None:
+            return dict(out)  # new dict: callers may add keys; tensors are never written to
+        return resample_points(out, self.n_points, subset_generator(self.seed, index, epoch))
 
-    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+    def _sample(self, index: int) -> dict[str, torch.Tensor]:
         self._process_state()
-        index = int(index)
         if index in self._samples:
-            return dict(self._samples[index])  # new dict: callers may add keys; tensors are never written to
+            return self._samples[index]
         out = self._load(index)
         size = sum(v.numel() * v.element_size() for v in out.values())
         if self._sample_bytes + size <= self.sample_cache_mb * 2**20:  # full: later samples load every time
             self._samples[index], self._sample_bytes = out, self._sample_bytes + size
-        return dict(out)
+        return out
 
     def _load(self, index: int) -> dict[str, torch.Tensor]:
         e, t = self.index.locate(index)
@@ -384,7 +388,7 @@ class ManiSkillH5Dataset(Dataset):
         except _H5_ERRORS as ex:
             raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
         try:
-            sample = convert_obs(raw, n_points=self.n_points, generator=self._generator(int(index)),
+            sample = convert_obs(raw, n_points=self.n_points, generator=subset_generator(self.seed, index),
                                  cameras=self.cameras, root_pose=root)
         except ValueError as ex:
             raise ValueError(f"{where}: {ex}") from ex

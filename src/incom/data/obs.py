@@ -74,6 +74,22 @@ def depth_to_metres(depth: np.ndarray) -> np.ndarray:
     return d
 
 
+def subset_generator(seed: int, index: int, epoch: int | None = None) -> torch.Generator:
+    """The generator of a sample's point subset: one per (seed, index), or per (seed, index, epoch)."""
+    key = [seed, index] if epoch is None else [seed, index, epoch]
+    return torch.Generator().manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0]))
+
+
+def resample_points(sample: dict[str, torch.Tensor], n_points: int,
+                    generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """``sample`` (a new dict) with its point subset drawn again from its own depth, as ``convert_obs`` drew
+    it; a sample without depth has no points to redraw and comes back as it is."""
+    if "point_cloud" not in sample or "depth" not in sample:
+        return dict(sample)
+    return sample | fuse_views(sample["depth"], sample["intrinsics"], sample["cam_to_base"], n_points,
+                               rgb=sample["images"], generator=generator)
+
+
 def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator | None = None,
                 cameras: tuple[str, ...] = DEFAULT_CAMERAS, root_pose: Any = None) -> dict[str, np.ndarray]:
     """A ManiSkill3 ``rgb+depth`` step (numpy or torch, optional leading batch dim 1) -> numpy schema fields.

@@ -68,3 +68,12 @@ def split_window(chunk: np.ndarray, t: int, length: int, history: int, horizon: 
     act[: len(future)] = future
     act_mask = np.arange(horizon) < len(future)
     return {"action_history": hist, "history_mask": hist_mask, "actions": act, "action_mask": act_mask}
+
+
+def split_item(item) -> tuple[int, int | None]:
+    """A dataset item key -> (sample index, epoch): ``index`` alone, or ``(index, epoch)`` for a sample whose
+    point subset is drawn afresh each epoch (``ResumableBatchSampler(epochs=True)``)."""
+    if isinstance(item, (tuple, list)):
+        index, epoch = item
+        return int(index), int(epoch)
+    return int(item), None
