@@ -457,7 +457,7 @@ def main() -> int:
     p.add_argument("--threads", type=int, default=1, help="the server's --threads")
     p.add_argument("--reset-every", type=int, default=50, help="requests per episode (then a reset)")
     p.add_argument("--execute", type=int, default=4, help="actions of each chunk reported as executed")
-    p.add_argument("--json", type=Path, default=REPO / "benchmarks/results/server_soak.json")
+    p.add_argument("--json", type=Path, default=REPO / "runs/server_soak.json")  # every request: a run output
     p.add_argument("--png", type=Path, default=REPO / "docs/plots/server_soak.png")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--from-json", type=Path, default=None, help="only redraw the PNG and summary of a run")

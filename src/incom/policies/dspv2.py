@@ -8,7 +8,8 @@ from __future__ import annotations
 from incom.policies.base import register_policy
 from incom.policies.incom import InComPolicy
 
-DSPV2 = {"fusion": "qformer", "scale_weights": "single_scale", "decoder": "dense"}
+# intent_token: DSPv2 reads the action history through h_t in c (InCoM's tiny preset keeps h_t out of it).
+DSPV2 = {"fusion": "qformer", "scale_weights": "single_scale", "decoder": "dense", "intent_token": True}
 
 
 @register_policy("dspv2")
