@@ -209,7 +209,7 @@ def test_sample_prediction_trains_and_predicts_and_bad_names_are_errors():
 def test_without_intent_token_the_history_reaches_the_decoder_only_through_the_scale_weights():
     b = batch()
     b.pop("actions")
-    kept, dropped = micro(), micro(intent_token=False)
+    kept, dropped = micro(intent_token=True), micro(intent_token=False)
     n_kept = kept.encode(b, kept._normalized(b))["cond"].shape[1]
     assert dropped.encode(b, dropped._normalized(b))["cond"].shape[1] == n_kept - 1
     # With fixed weights nothing else carries the history, so the chunk cannot depend on it (adaLN off: its
@@ -218,7 +218,8 @@ def test_without_intent_token_the_history_reaches_the_decoder_only_through_the_s
                    flow_temperature=0.0).eval()
     other = dict(b, action_history=b["action_history"].flip(1) * -1)
     assert torch.equal(policy.predict_action_chunk(b), policy.predict_action_chunk(other))
-    with_token = micro(adaln=False, scale_weights="fixed_uniform", flow_temperature=0.0).eval()
+    with_token = micro(intent_token=True, adaln=False, scale_weights="fixed_uniform",
+                       flow_temperature=0.0).eval()
     assert not torch.allclose(with_token.predict_action_chunk(b), with_token.predict_action_chunk(other))
 
 
