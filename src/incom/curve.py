@@ -157,14 +157,19 @@ def eval_points(run: Path, pattern: str = EVALS) -> list[dict]:
     return [_pool(step, bs, found) for step, found in sorted(by_step.items())]
 
 
-def success_aggregate(runs: list[dict]) -> list[dict]:
-    """Per sample count: successes and episodes pooled over the runs evaluated there, rate and interval."""
+def _by_samples(runs: list[dict], key: str) -> list[tuple[int, list[dict]]]:
+    """Each run's ``key`` rows grouped by training sample count, in increasing order."""
     by_x = defaultdict(list)
     for run in runs:
-        for point in run["evals"]:
-            by_x[point["samples_seen"]].append(point)
+        for row in run[key]:
+            by_x[row["samples_seen"]].append(row)
+    return sorted(by_x.items())
+
+
+def success_aggregate(runs: list[dict]) -> list[dict]:
+    """Per sample count: successes and episodes pooled over the runs evaluated there, rate and interval."""
     out = []
-    for x, points in sorted(by_x.items()):
+    for x, points in _by_samples(runs, "evals"):
         k, n = sum(p["successes"] for p in points), sum(p["episodes"] for p in points)
         lo, hi = wilson(k, n)
         out.append({"samples_seen": x, "runs": len(points), "successes": k, "episodes": n, "rate": k / n,
@@ -174,12 +179,8 @@ def success_aggregate(runs: list[dict]) -> list[dict]:
 
 def aggregate(runs: list[dict]) -> list[dict]:
     """Per training sample count: how many runs have it and each figure's mean, std (ddof=0), min and max."""
-    by_x = defaultdict(list)
-    for run in runs:
-        for row in run["checkpoints"]:
-            by_x[row["samples_seen"]].append(row)
     out = []
-    for x, rows in sorted(by_x.items()):
+    for x, rows in _by_samples(runs, "checkpoints"):
         entry = {"samples_seen": x, "runs": len(rows)}
         for key in (k for k in FIGURES if k in rows[0]):
             v = np.array([r[key] for r in rows], dtype=np.float64)
