@@ -2,7 +2,7 @@
 # Learning curves (benchmarks/results/learning.md), by default on `close` at the quick start's budget: one training
 # run per (config, seed), two side by side at one thread each, 4 checkpoints; then success on held-out env seeds
 # (evaluation seed 1 = env seeds 100000-100019) and the curve figure from held-out demos (seeds 10000+).
-# TASK, DEMOS, HELDOUT, STEPS, N_DEMOS, OUT, PLOT override the defaults.
+# TASK, DEMOS, HELDOUT, STEPS, N_DEMOS, HOLD (collect --hold), OUT, PLOT override the defaults.
 # Usage: bash benchmarks/learning.sh CONFIG SEED [CONFIG SEED ...]; CONFIG is one of the names below.
 # Resumable: a finished run, evaluation or curve point is not redone.
 set -euo pipefail
@@ -13,10 +13,12 @@ DEMOS=${DEMOS:-runs/demos/$TASK}
 HELDOUT=${HELDOUT:-runs/demos/${TASK}_heldout}
 STEPS=${STEPS:-1200}
 N_DEMOS=${N_DEMOS:-30}
+HOLD=${HOLD:-0}
 INCOM=.venv/bin/incom
 export OMP_NUM_THREADS=1
-[ -d "$DEMOS" ] || $INCOM collect --task "$TASK" --episodes "$N_DEMOS" --out "$DEMOS" --workers 2
-[ -d "$HELDOUT" ] || $INCOM collect --task "$TASK" --episodes 10 --seed 10000 --out "$HELDOUT" --workers 2
+[ -d "$DEMOS" ] || $INCOM collect --task "$TASK" --episodes "$N_DEMOS" --out "$DEMOS" --workers 2 --hold "$HOLD"
+[ -d "$HELDOUT" ] || $INCOM collect --task "$TASK" --episodes 10 --seed 10000 --out "$HELDOUT" --workers 2 \
+  --hold "$HOLD"
 
 config_args() {  # a name for each measured variant of today's tiny preset (benchmarks/results/learning.md)
   case "$1" in
@@ -24,6 +26,7 @@ config_args() {  # a name for each measured variant of today's tiny preset (benc
     intent_adaln) echo "--set intent_token=true" ;;  # adaLN vector = proprio + h_t (the preset before issue 20)
     velocity) echo "--set flow_prediction=velocity" ;;  # the paper's v-prediction instead of x-prediction
     no_pos) echo "--set token_positions=false" ;;  # perception tokens without their 3D position
+    pts) echo "--set points.min_z=0.05 --set points.sampler=voxel" ;;  # ground removed, one point per 2 cm voxel
     mlp) echo "--policy mlp" ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac

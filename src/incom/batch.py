@@ -26,12 +26,12 @@ Every float field is finite with ``|x| <= MAX_ABS``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NoReturn
 
 import torch
 
-from incom.geometry import camera_rig
+from incom.geometry import PointSampling, camera_rig
 
 Batch = dict[str, torch.Tensor]
 
@@ -73,6 +73,7 @@ class BatchSpec:
     needs_camera_geometry: bool = False
     image_size: int | None = None
     n_points: int | None = None
+    sampling: PointSampling = field(default_factory=PointSampling)  # which pixels a pipeline fuses to points
 
     def __post_init__(self):
         for name in ("image_size", "n_points"):

@@ -7,6 +7,8 @@ written last). ``RUN/checkpoints/last`` is a text file naming the newest complet
 (write, then rename) only after that dir exists. Readers take the newest checkpoint that verifies and log each
 one they skip; an explicitly named checkpoint that fails is an error. Dirs are renamed out of the ``step_*``
 names before deletion, and each save (and ``incom train`` at start) clears what killed writes and prunes left.
+A policy config in a format this incom cannot load with its meaning (``incom.config.read_saved``; when to bump
+``CONFIG_FORMAT``: beside it) is a ConfigFormatError naming its file, never a fallback to an older checkpoint.
 """
 
 from __future__ import annotations
@@ -27,7 +29,8 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from incom.policies.base import CONFIG_FILE, WEIGHTS_FILE, read_policy_meta
+from incom.config import ConfigFormatError, read_saved
+from incom.policies.base import CONFIG_FILE, WEIGHTS_FILE, policy_class, read_policy_meta
 
 CKPT_DIR, LAST_FILE, POLICY_DIR, MANIFEST_FILE = "checkpoints", "last", "policy", "manifest.json"
 STATE_FILE, LEGACY_STATE_FILE = "trainer_state.safetensors", "trainer_state.pt"
@@ -179,10 +182,17 @@ def _check_header(path: Path) -> None:
         raise ValueError(f"cannot read weights {path}: {e}") from e
 
 
+def _check_format(policy_dir: Path) -> None:
+    """A ConfigFormatError naming ``policy_dir``'s config file when its format cannot be loaded as meant."""
+    meta = read_policy_meta(policy_dir)
+    read_saved(policy_class(meta["policy"]).config_class, meta["config"], str(policy_dir / CONFIG_FILE))
+
+
 def verify_checkpoint(checkpoint_dir: str | os.PathLike, policy_only: bool = False) -> None:
     """Raise ValueError naming the first bad file: one not matching its manifest size and sha256, or a policy
-    config that does not parse. ``policy_only`` checks just ``policy/`` (all that serving needs). A checkpoint
-    written before manifests is accepted unverified, after its config and weights header parse."""
+    config that does not parse or is in a format this incom cannot load (ConfigFormatError). ``policy_only``
+    checks just ``policy/`` (all that serving needs). A checkpoint written before manifests is accepted
+    unverified, after its config and weights header parse."""
     ckpt = Path(checkpoint_dir)
     files = _read_manifest(ckpt)
     if files is None:
@@ -190,7 +200,7 @@ def verify_checkpoint(checkpoint_dir: str | os.PathLike, policy_only: bool = Fal
     for rel, (size, sha256) in (files or {}).items():
         if not policy_only or rel.startswith(f"{POLICY_DIR}/"):
             _check_file(ckpt / rel, size, sha256)
-    read_policy_meta(ckpt / POLICY_DIR)
+    _check_format(ckpt / POLICY_DIR)
 
 
 def _verified_state(checkpoint_dir: Path) -> dict:
@@ -306,6 +316,8 @@ def _first_good(run_dir: str | os.PathLike, check) -> tuple[Path, object] | None
     for ckpt in _candidates(run_dir):
         try:
             return ckpt, check(ckpt)
+        except ConfigFormatError:
+            raise  # the run's format, not one checkpoint's damage: an older checkpoint is no better
         except (ValueError, OSError) as e:  # OSError: a file went away while being read
             log.warning("skipping checkpoint %s: %s", ckpt, e)
     return None
@@ -339,6 +351,8 @@ def latest_policy_dir(run_or_policy_dir: str | os.PathLike) -> Path:
     if (path / CONFIG_FILE).is_file() or (path / WEIGHTS_FILE).is_file():
         if _policy_in_checkpoint(path):
             verify_checkpoint(path.parent, policy_only=True)
+        else:
+            _check_format(path)
         return path
     if _STEP_RE.match(path.name) or (path / POLICY_DIR).is_dir():
         verify_checkpoint(path, policy_only=True)

@@ -173,8 +173,80 @@ class PolicyConfig(TypedConfig):
                          proprio_dim=self.proprio_dim, cameras=tuple(self.cameras))
 
 
+# --- the format of a saved policy config --------------------------------------------------------------------
+# Bump CONFIG_FORMAT, with a FORMAT_CHANGES entry, when a saved config would load with another meaning under
+# the same keys (a module that computes something else, a new field whose default is not the old behaviour);
+# a new field whose default keeps the old behaviour (e.g. a new PointsConfig option) needs no bump.
+CONFIG_FORMAT = 2
+FORMAT_KEY = "config_format"  # written first in every saved policy config (``to_dict``)
+
+
+class FormatChange(typing.NamedTuple):
+    """What format n changed from n - 1, in the config classes named (and their subclasses); ``restore``:
+    values for the top-level keys it added that give an older config its old meaning exactly (None: none
+    can, such configs must be retrained)."""
+
+    what: str
+    classes: tuple[str, ...]
+    restore: dict | None = None
+
+
+FORMAT_CHANGES = {
+    # 1: saved before formats existed (no FORMAT_KEY; InComConfig's also without token_positions).
+    # 2: a missing token_positions alone would load exactly as false, but the exchange changed with it.
+    2: FormatChange("DCFM's exchange attends to the other branch's whole sequence instead of its Trend Token "
+                    "alone, and voxel tokens carry their position (token_positions) (commit dd7023e)",
+                    ("InComConfig",)),
+}
+
+
+class ConfigFormatError(ValueError):
+    """A saved config this incom cannot load with its meaning: an older format a change since cannot
+    restore, or a newer one."""
+
+
+def _saved_format(d: dict, source: str) -> tuple[int, str]:
+    """(format, how it was told) of a saved config dict. One without FORMAT_KEY predates formats: 2 if it
+    has ``token_positions`` (added in dd7023e with format 2's changes), else 1. Classes format 2 left alone
+    (all but InComConfig) have no such key, so theirs read as 1 and load unchanged."""
+    if FORMAT_KEY not in d:
+        if "token_positions" in d:
+            return 2, " (unversioned, with token_positions: saved after commit dd7023e)"
+        return 1, " (unversioned: saved before config formats existed)"
+    fmt = d[FORMAT_KEY]
+    if type(fmt) is not int or fmt < 1:
+        raise ConfigFormatError(f"{source}: {FORMAT_KEY} must be an int >= 1, got {fmt!r}")
+    return fmt, ""
+
+
+def read_saved(cls, d: dict, source: str) -> dict:
+    """``d``, a saved ``cls`` config, in today's meaning: FORMAT_KEY dropped and, for each change since its
+    format that concerns ``cls``, the keys that change added set to their ``restore`` values (the old
+    meaning, exactly). A ConfigFormatError naming ``source`` when the format is newer than this incom's, or
+    older with a change since that nothing restores (today: every InComConfig saved before dd7023e)."""
+    if not isinstance(d, dict):
+        raise ValueError(f"{source}: a config must be a JSON object, got {type(d).__name__}")  # noqa: TRY004
+    fmt, told = _saved_format(d, source)
+    if fmt > CONFIG_FORMAT:
+        raise ConfigFormatError(f"{source} is in config format {fmt}, newer than this incom's "
+                                f"{CONFIG_FORMAT}: upgrade incom to load it")
+    names = {c.__name__ for c in cls.__mro__}
+    changes = [c for n, c in sorted(FORMAT_CHANGES.items()) if n > fmt and names & set(c.classes)]
+    lost = [c.what for c in changes if c.restore is None]
+    if lost:
+        raise ConfigFormatError(f"{source} is in config format {fmt}{told}, this incom's is "
+                                f"{CONFIG_FORMAT}; since then {'; '.join(lost)}: its keys now describe "
+                                "another model, so retrain it")
+    out = {k: v for k, v in d.items() if k != FORMAT_KEY}
+    for change in changes:
+        out = {**change.restore, **out}
+    return out
+
+
 def to_dict(cfg) -> dict:
-    return dataclasses.asdict(cfg)
+    """``cfg`` as a JSON-able dict; a policy config's starts with FORMAT_KEY, which loading reads."""
+    d = dataclasses.asdict(cfg)
+    return {FORMAT_KEY: CONFIG_FORMAT, **d} if isinstance(cfg, PolicyConfig) else d
 
 
 def coerce(hint, value):
@@ -218,8 +290,13 @@ def _check_known(cls, keys, doing: str) -> None:
 
 
 def from_dict(cls, d: dict):
-    """Dataclass ``cls`` from a (JSON) dict, values coerced to the declared types; unknown keys are errors."""
-    _check_known(cls, d, "cannot build")
+    """Dataclass ``cls`` from a (JSON) dict, values coerced to the declared types; unknown keys are errors.
+
+    A policy config's dict is a saved one: ``read_saved`` reads it in today's meaning or refuses it."""
+    saved = issubclass(cls, PolicyConfig)
+    _check_known(cls, set(d) - {FORMAT_KEY} if saved else d, "cannot build")  # a typo is named first
+    if saved:
+        d = read_saved(cls, d, f"a saved {cls.__name__}")
     hints = _hints(cls)
     return cls(**{key: coerce(hints[key], value) for key, value in d.items()})
 
@@ -267,5 +344,6 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
-__all__ = ["PolicyConfig", "Range", "TypedConfig", "check_fields", "coerce", "field", "from_dict",
-           "parse_overrides", "ranged", "replace", "to_dict"]
+__all__ = ["CONFIG_FORMAT", "FORMAT_CHANGES", "FORMAT_KEY", "ConfigFormatError", "FormatChange",
+           "PolicyConfig", "Range", "TypedConfig", "check_fields", "coerce", "field", "from_dict",
+           "parse_overrides", "ranged", "read_saved", "replace", "to_dict"]

@@ -10,6 +10,10 @@ length, as MS-HAB's evaluation ignores terminations; ``stop_at_success`` ends th
 pose. Episode ``i`` of seed ``s`` resets the env with seed ``s * 100000 + i``; the policy's sampling generator
 uses the same seed. Control ticks between re-plans step the physics without rendering the cameras (nothing
 reads those observations).
+
+Each episode also records what went wrong (``outcome``, ``failure``: :func:`episode_outcome`, from the success
+terms the env reports in every step's ``info``, blind steps included) and the result counts the failure labels
+(``failures``, ``failures_seeds``).
 """
 
 from __future__ import annotations
@@ -24,11 +28,30 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from incom.envs import GYM_IDS
 from incom.history import ActionHistory
 from incom.observation import observation_to_batch
 from incom.threads import add_threads_argument, set_threads
 
 SEED_STRIDE = 100_000
+NEAR_M = 0.05  # tcp this close to the object (handle) centre could grasp it; the close expert gets to 0.039
+DRAWER_SUBTASKS = ("open", "close")
+# Each success term's info names: HabLite's first, then MS-HAB's where it differs (it reports no distances).
+TERMS = {"tcp_obj_dist": ("tcp_obj_dist",), "grasped": ("is_grasped",), "lifted": ("lifted",),
+         "at_goal": ("at_goal", "obj_at_goal"), "ee_rest": ("ee_rest",),
+         "static": ("is_robot_static", "is_static"), "drawer_fraction": ("drawer_fraction",),
+         "travel": ("articulation_open", "articulation_closed")}
+INFO_KEYS = ("success", *(name for names in TERMS.values() for name in names))
+# Per subtask, the stages its success needs in order: (failure label, outcome field, the value that fails).
+STAGES = {
+    "pick": (("never_near", "near_ever", False), ("no_grasp", "grasped_ever", False),
+             ("no_lift", "lifted_ever", False), ("dropped", "grasped_at_end", False),
+             ("not_at_rest", "ee_rest_at_end", False), ("not_static", "static_at_end", False)),
+    "place": (("not_at_goal", "at_goal_at_end", False), ("still_grasped", "grasped_at_end", True),
+              ("not_at_rest", "ee_rest_at_end", False), ("not_static", "static_at_end", False)),
+    "drawer": (("never_near", "near_ever", False), ("not_enough_travel", "enough_travel_at_end", False),
+               ("not_at_rest", "ee_rest_at_end", False), ("not_static", "static_at_end", False)),
+}
 _W: dict = {}  # per-worker-process policy + env, set by _init_worker
 
 
@@ -40,11 +63,94 @@ def _round(x, nd: int = 4) -> list:
     return np.round(np.asarray(x, dtype=np.float64), nd).tolist()
 
 
+def subtask_of(task: str) -> str:
+    """"pick", "HabLitePick-v0", "mshab:set_table/pick@val" -> "pick"; any other name is returned as it is."""
+    by_id = {v: k for k, v in GYM_IDS.items()}
+    return by_id.get(task) or task.removeprefix("mshab:").partition("@")[0].rpartition("/")[2]
+
+
+def info_terms(info: dict) -> dict:
+    """The success terms of one step's ``info`` as plain scalars (what an episode keeps of it)."""
+    return {k: _scalar(info[k]) for k in INFO_KEYS if k in info}
+
+
+def _scalar(v):
+    if isinstance(v, torch.Tensor):  # a (CUDA) tensor from an env not wrapped by IncomEnv
+        return v.reshape(-1)[0].item()
+    return np.asarray(v).reshape(-1)[0].item()
+
+
+def _term(info: dict, term: str):
+    """The term under its first name present in ``info``; None where the env does not report it."""
+    return next((info[name] for name in TERMS[term] if name in info), None)
+
+
+def _at_end(infos: list[dict], term: str) -> bool | None:
+    value = _term(infos[-1], term)
+    return None if value is None else bool(value)
+
+
+def _ever(infos: list[dict], term: str) -> bool | None:
+    values = [v for v in (_term(i, term) for i in infos) if v is not None]
+    return any(bool(v) for v in values) if values else None
+
+
+def dropped(infos: list[dict]) -> bool | None:
+    """Whether the object left the gripper (grasped at the step before, not now) at a step that was neither a
+    success nor, where reported, at the goal; None where grasping is not reported."""
+    grasped = [_term(i, "grasped") for i in infos]
+    if any(g is None for g in grasped):
+        return None
+    return any(before and not now and not i.get("success") and not _term(i, "at_goal")
+               for before, now, i in zip(grasped, grasped[1:], infos[1:]))
+
+
+def episode_outcome(infos: list[dict], subtask: str, *, ran_to_length: bool) -> dict:
+    """What an episode reached, from its infos (the reset's, then every step's; a term the env does not report
+    gives None): ``closest_tcp_obj_dist`` (m, to the object or handle), ``timed_out`` (ran to the episode
+    length, no success at the end), ``ee_rest_at_end``, ``static_at_end``; for pick/place ``grasped_ever``,
+    ``grasped_at_end``, ``dropped`` (:func:`dropped`), ``lifted_ever``, ``at_goal_at_end``; for open/close the
+    final ``drawer_fraction`` and ``enough_travel_at_end``. ``failure``: :func:`failure_label`."""
+    if not infos:
+        raise ValueError("episode_outcome needs at least the reset's info")
+    success = [bool(i.get("success", False)) for i in infos]
+    dists = [float(d) for d in (_term(i, "tcp_obj_dist") for i in infos) if d is not None]
+    out = {"closest_tcp_obj_dist": round(min(dists), 4) if dists else None,
+           "timed_out": ran_to_length and not success[-1],
+           "ee_rest_at_end": _at_end(infos, "ee_rest"), "static_at_end": _at_end(infos, "static")}
+    if subtask in DRAWER_SUBTASKS:  # HabLite's is_grasped there is the table object's: not read
+        fraction = _term(infos[-1], "drawer_fraction")
+        out |= {"drawer_fraction": None if fraction is None else round(float(fraction), 4),
+                "enough_travel_at_end": _at_end(infos, "travel")}
+    else:
+        out |= {"grasped_ever": _ever(infos, "grasped"), "grasped_at_end": _at_end(infos, "grasped"),
+                "dropped": dropped(infos), "lifted_ever": _ever(infos, "lifted"),
+                "at_goal_at_end": _at_end(infos, "at_goal")}
+    out["failure"] = failure_label(out, subtask, success_once=any(success), success_at_end=success[-1])
+    return out
+
+
+def failure_label(outcome: dict, subtask: str, *, success_once: bool, success_at_end: bool) -> str | None:
+    """Why the last step is not a success (None: it is; the label explains success at the end, MS-HAB's second
+    metric): the subtask's first stage (``STAGES``) that failed, skipping terms the env does not report, or
+    ``unexplained`` when every reported one holds (an unreported term failed: MS-HAB's robot_rest, force
+    limit). An episode that succeeded once (MS-HAB's main metric) but not at the end gets ``lost:<label>``."""
+    if success_at_end:
+        return None
+    d = outcome.get("closest_tcp_obj_dist")
+    fields = {**outcome, "near_ever": None if d is None else d <= NEAR_M}
+    stages = STAGES.get("drawer" if subtask in DRAWER_SUBTASKS else subtask, ())
+    failed = (name for name, field, bad in stages if fields.get(field) is not None and fields[field] == bad)
+    label = next(failed, "unexplained")
+    return f"lost:{label}" if success_once else label
+
+
 def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps: int | None = None,
                 temporal_ensemble: bool = False, video_dir: Path | None = None, task: str = "task",
                 stop_at_success: bool = False, stationary_head: bool = False) -> dict:
     """Roll one episode (``max_steps`` None: the env's length); returns its record (success once / at end, the
-    first success step, executed actions, per-step scale weights of the chunk each action came from)."""
+    first success step, executed actions, per-step scale weights of the chunk each action came from, and its
+    ``outcome`` and ``failure`` label from every step's info: :func:`episode_outcome`)."""
     cfg, spec = policy.config, policy.config.batch_spec()
     max_steps = max_steps or env.max_episode_steps
     s = env_seed(seed, episode)
@@ -57,7 +163,7 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     head = list(env.cameras).index("fetch_head") if "fetch_head" in env.cameras else 0
     success = bool(info.get("success", False))
     first = 0 if success else None
-    step, w_chunk = 0, None
+    step, w_chunk, truncated, terms = 0, None, False, [info_terms(info)]
     while step < max_steps and not (stop_at_success and first is not None):
         if video_dir is not None:
             frames.append(np.asarray(obs["images"])[head].transpose(1, 2, 0))
@@ -79,6 +185,7 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
         obs, _, terminated, truncated, info = step_env(env, action, observe)
         history.extend(action)
         actions.append(action)
+        terms.append(info_terms(info))  # blind steps have info too: physics and task state are stepped
         if w_chunk is not None:
             weights.append(_round(w_chunk[0].float().cpu()))
         success, step = bool(info.get("success", False)), step + 1
@@ -88,6 +195,8 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     record = {"seed": seed, "episode": episode, "env_seed": s, "success": first is not None,
               "success_once": first is not None, "success_at_end": None if stop_at_success else success,
               "success_step": first, "steps": step, "replan_steps": replans, "actions": _round(actions)}
+    outcome = episode_outcome(terms, subtask_of(task), ran_to_length=step >= max_steps or truncated)
+    record["failure"], record["outcome"] = outcome.pop("failure"), outcome
     if weights:
         record["scale_weights"] = weights
     if video_dir is not None and frames:
@@ -136,11 +245,11 @@ def _default_make_env():
     return envs.make
 
 
-def _init_worker(policy_dir: str, task: str, n_points: int, make_env, device: str, threads: int,
+def _init_worker(policy_dir: str, task: str, env_kw: dict, make_env, device: str, threads: int,
                  overrides: dict | None) -> None:
     from incom.policies.base import Policy
     torch.set_num_threads(threads)
-    _W["env"] = make_env(task, n_points=n_points)  # first: a plugin env factory may register policies
+    _W["env"] = make_env(task, **env_kw)  # first: a plugin env factory may register policies
     _W["policy"] = Policy.load(policy_dir, map_location=device, overrides=overrides)
 
 
@@ -148,11 +257,11 @@ def _worker_episode(seed: int, episode: int, opts: dict) -> dict:
     return run_episode(_W["policy"], _W["env"], seed, episode, **opts)
 
 
-def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers: int, overrides: dict | None,
+def _episodes(jobs, policy, policy_dir, task, env_kw, make_env, opts, workers: int, overrides: dict | None,
               threads: int):
     """Yield episode records, in one process (reusing one env) or ``workers`` spawned processes."""
     if workers <= 1:
-        env = make_env(task, n_points=n_points)  # one env for all episodes: creating one costs seconds
+        env = make_env(task, **env_kw)  # one env for all episodes: creating one costs seconds
         try:
             for seed, i in jobs:
                 yield run_episode(policy, env, seed, i, **opts)
@@ -164,7 +273,7 @@ def _episodes(jobs, policy, policy_dir, task, n_points, make_env, opts, workers:
     threads = max(1, threads // workers)  # the workers share the cores this process was given
     # spawn: a forked SAPIEN/Vulkan context is not safe to reuse in the child.
     with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
-                             initargs=(str(policy_dir), task, n_points, make_env, str(policy.device), threads,
+                             initargs=(str(policy_dir), task, env_kw, make_env, str(policy.device), threads,
                                        overrides)) as ex:
         futures = [ex.submit(_worker_episode, s, i, opts) for s, i in jobs]
         for f in as_completed(futures):
@@ -188,7 +297,9 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
         raise ValueError(f"--temporal-ensemble: policy {policy.name!r} has no select_action")
     if workers > 1 and policy_dir is None:
         raise ValueError("workers > 1 needs policy_dir")
-    n_points = policy.config.batch_spec().cloud_points if n_points is None else n_points
+    spec = policy.config.batch_spec()
+    # The env fuses its points as the policy's datasets did (make_env gets n_points= and sampling=).
+    env_kw = {"n_points": spec.cloud_points if n_points is None else n_points, "sampling": spec.sampling}
     t0 = time.perf_counter()
     opts = {"execute": execute, "max_steps": max_steps, "temporal_ensemble": temporal_ensemble,
             "video_dir": video_dir, "task": task, "stop_at_success": stop_at_success,
@@ -197,7 +308,7 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
     records = []
     bar = tqdm(total=len(jobs), desc=f"eval {task}", dynamic_ncols=True)
     threads = threads or torch.get_num_threads()
-    for rec in _episodes(jobs, policy.eval(), policy_dir, task, n_points, make_env, opts, workers, overrides,
+    for rec in _episodes(jobs, policy.eval(), policy_dir, task, env_kw, make_env, opts, workers, overrides,
                          threads):
         records.append(rec)
         bar.update(1)
@@ -209,7 +320,18 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
             **{f"{k}_at_end": v for k, v in at_end.items()}, "execute": execute,
             "max_steps": opts["max_steps"], "temporal_ensemble": temporal_ensemble, "workers": workers,
             "stop_at_success": stop_at_success, "stationary_head": stationary_head,
-            "overrides": overrides or {}, "episodes": records, "wall_s": time.perf_counter() - t0}
+            "overrides": overrides or {}, **failure_counts(records, seeds), "episodes": records,
+            "wall_s": time.perf_counter() - t0}
+
+
+def failure_counts(records: list[dict], seeds) -> dict:
+    """``failures``: how many episodes got each failure label (most frequent first; successes at the end are
+    not counted), and ``failures_seeds``: the same per seed."""
+    def count(rs):
+        labels = [r["failure"] for r in rs if r.get("failure") is not None]
+        return {k: labels.count(k) for k in sorted(set(labels), key=lambda k: (-labels.count(k), k))}
+    return {"failures": count(records),
+            "failures_seeds": {str(s): count([r for r in records if r["seed"] == s]) for s in seeds}}
 
 
 def _rates(records: list[dict], seeds, key: str) -> dict:
@@ -234,7 +356,18 @@ def markdown_table(result: dict) -> str:
         rows.append(f"| {result['task']} | {result['policy']} | {metric} | {cells} | "
                     f"{100 * result[f'mean{suffix}']:.1f} ± {100 * result[f'std{suffix}']:.1f} | "
                     f"{result['episodes_per_seed']} |")
-    return f"Success rate (%), `{result.get('command', '')}`\n\n" + "\n".join(rows) + "\n"
+    table = f"Success rate (%), `{result.get('command', '')}`\n\n" + "\n".join(rows) + "\n"
+    return table + failures_line(result)
+
+
+def failures_line(result: dict) -> str:
+    """A line under the table: the failure labels' counts over all episodes ("" for results without them)."""
+    failures = result.get("failures")
+    if failures is None:
+        return ""
+    n = len(result["episodes"])
+    counts = ", ".join(f"`{k}` {v}" for k, v in failures.items()) or "none"
+    return f"\nWhy episodes were not a success at the end ({sum(failures.values())} of {n}): {counts}\n"
 
 
 def _heldout_dataset(folders: list[str], config):
@@ -251,7 +384,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=int, default=189, help="episodes per seed")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
-    p.add_argument("--out", help="result JSON (default RUN/eval/TASK.json); the .md table goes next to it")
+    p.add_argument("--out", help="result JSON (default RUN/eval/TASK.json, for a checkpoint of a run "
+                   "RUN/eval/TASK_step_NNNNNNN.json); the .md table goes next to it")
     p.add_argument("--video", help="write head-camera mp4s here")
     p.add_argument("--execute", type=int, default=None,
                    help="actions run per chunk before re-planning (default Tp)")
@@ -273,6 +407,22 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--heldout-samples", type=int, default=128)
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="inference config override, e.g. flow_temperature=0 (repeatable)")
+
+
+def default_out(run: str, policy_dir: Path, task: str) -> Path:
+    """The result's path without ``--out``: ``RUN/eval/TASK.json`` for a run dir (its newest checkpoint),
+    ``RUN/eval/TASK_step_NNNNNNN.json`` for one of its checkpoints named (or that checkpoint's ``policy/``),
+    ``POLICY/eval/TASK.json`` for a policy outside a run.
+    Inside ``RUN/eval/`` the learning curve finds them (``incom.curve.EVALS``) and checkpoint pruning does not
+    delete them; the step in the name keeps one checkpoint's result from overwriting another's."""
+    from incom.checkpoint import CKPT_DIR, POLICY_DIR
+    ckpt = Path(policy_dir).parent
+    step = ckpt.name.removeprefix("step_")
+    if Path(policy_dir).name != POLICY_DIR or not step.isdigit() or ckpt.parent.name != CKPT_DIR:
+        return Path(run) / "eval" / f"{task}.json"
+    run_dir = ckpt.parent.parent
+    name = f"{task}.json" if Path(run).resolve() == run_dir.resolve() else f"{task}_{ckpt.name}.json"
+    return run_dir / "eval" / name
 
 
 def main(args: argparse.Namespace) -> int:
@@ -301,7 +451,7 @@ def main(args: argparse.Namespace) -> int:
         result["heldout"] = mse | {"data": args.heldout}
         print(f"held-out action MSE {result['heldout']['mse']:.4f} "
               f"(base {result['heldout']['mse_base']:.4f}, arm {result['heldout']['mse_arm']:.4f})")
-    out = Path(args.out) if args.out else Path(args.run) / "eval" / f"{args.task}.json"
+    out = Path(args.out) if args.out else default_out(args.run, policy_dir, args.task)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
     out.with_suffix(".md").write_text(markdown_table(result))

@@ -27,7 +27,8 @@ def observation_to_batch(obs, history: ActionHistory, spec: BatchSpec, *,
     ``history``); arrays are copied (received buffers may be read-only) and floats become float32, the
     schema's (policies cast to their own dtype). Per-camera fields may be a ``(V, ...)`` array in
     ``spec.cameras`` order or a ``{camera: array}`` map. When ``spec.needs_points`` and ``obs`` has no
-    ``point_cloud``, ``spec.cloud_points`` points are fused from depth + intrinsics + cam_to_base. Raises
+    ``point_cloud``, ``spec.cloud_points`` points are fused from depth + intrinsics + cam_to_base by
+    ``spec.sampling``. Raises
     ValueError naming the bad field; the batch schema itself is left to ``Policy.validate``.
     """
     _check_fields(obs)
@@ -37,7 +38,7 @@ def observation_to_batch(obs, history: ActionHistory, spec: BatchSpec, *,
             value = _stack_cameras(key, value, spec.cameras)
         batch[key] = _to_tensor(key, value)
     if spec.needs_points and "point_cloud" not in batch:
-        batch.update(_fuse(batch, spec.cloud_points))
+        batch.update(_fuse(batch, spec.cloud_points, spec))
     actions, mask = history.arrays()
     batch["action_history"], batch["history_mask"] = torch.from_numpy(actions), torch.from_numpy(mask)
     return {k: v.unsqueeze(0).to(device) for k, v in batch.items()}
@@ -73,7 +74,7 @@ def _to_tensor(key: str, value) -> torch.Tensor:
     return t.float() if t.is_floating_point() and t.dtype != torch.float32 else t
 
 
-def _fuse(batch: Batch, n_points: int) -> Batch:
+def _fuse(batch: Batch, n_points: int, spec: BatchSpec) -> Batch:
     need = [k for k in ("depth", "intrinsics", "cam_to_base") if k not in batch]
     if need:
         raise ValueError(f"observation has no 'point_cloud' and lacks {need} to compute one from depth")
@@ -83,6 +84,6 @@ def _fuse(batch: Batch, n_points: int) -> Batch:
     g = torch.Generator().manual_seed(FUSE_SEED)
     try:
         return fuse_views(depth, batch["intrinsics"].float(), batch["cam_to_base"].float(), n_points,
-                          rgb=batch.get("images"), generator=g)
+                          rgb=batch.get("images"), sampling=spec.sampling, generator=g)
     except RuntimeError as e:  # broadcasting errors from mismatched per-camera shapes
         raise ValueError(f"cannot fuse a point cloud from depth/intrinsics/cam_to_base: {e}") from e

@@ -10,6 +10,7 @@ from incom.batch import BatchSpec, validate_batch
 from incom.config import PolicyConfig
 from incom.data import ManiSkillH5Dataset, make_dataset
 from incom.data.stats import load_stats
+from incom.geometry import PointSampling
 
 
 def test_index_and_dims(demo_h5):
@@ -171,7 +172,8 @@ def test_make_dataset_dispatches_lerobot_folders(tmp_path, monkeypatch):
     (tmp_path / "meta" / "info.json").write_text("{}")
     out = make_dataset(tmp_path, PolicyConfig(history=3, horizon=5, cameras=("cam_high",)))
     assert calls == [(tmp_path, out)]
-    assert out == {"history": 3, "horizon": 5, "cameras": ("cam_high",), "n_points": 1024, "seed": 0}
+    assert out == {"history": 3, "horizon": 5, "cameras": ("cam_high",), "n_points": 1024, "seed": 0,
+                   "sampling": PointSampling()}
 
 
 def test_truncated_and_garbage_files_name_the_file(make_h5, tmp_path):

@@ -174,6 +174,20 @@ def test_perturbed_collection_labels_with_the_expert_and_keeps_what_ran(lite_env
         collect_demos("place", 2, tmp_path, seed=0, env=env.env)
 
 
+@pytest.mark.sim
+def test_hold_records_steps_past_the_first_success_and_is_part_of_the_folder(lite_env, tmp_path):
+    env = lite_env("place")
+    collect_demos("place", 1, tmp_path, seed=0, env=env.env, hold=5)
+    with h5py.File(tmp_path / "HabLitePlace-v0_seed000000.h5") as f:
+        success, actions = f["traj_0/success"][:], f["traj_0/actions"][:]
+    first = int(np.argmax(success))
+    assert success[first] and not success[:first].any() and len(success) == first + 6
+    assert np.abs(actions[first + 1:, :7]).mean() < 0.05  # the expert holds the arm (nearly) still at rest
+    assert json.loads((tmp_path / PROGRESS).read_text())["hold"] == 5
+    with pytest.raises(ValueError, match="--hold"):  # no mix of demos with and without the finish
+        collect_demos("place", 2, tmp_path, seed=0, env=env.env)
+
+
 def _read(node, t):
     return {k: _read(node[k], t) for k in node} if isinstance(node, h5py.Group) else node[t]
 
@@ -217,3 +231,25 @@ def test_observe_after_blind_steps_equals_the_observed_step(lite_env):
     # Subsampled by the episode's generator, which advanced once per observation: the same cloud, another
     # draw of its points.
     assert late["point_cloud"].shape == seen["point_cloud"].shape
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("task, own", [("pick", "lifted"), ("place", "at_goal"),
+                                       ("open", "articulation_open"), ("close", "articulation_closed")])
+def test_info_reports_each_success_term(lite_env, task, own):
+    """``info`` carries the terms success is made of (incom.evaluate's failure labels), blind steps too."""
+    env = lite_env(task, render=False)
+    _, info = env.reset(seed=0)
+    u = env.unwrapped
+    assert {"tcp_obj_dist", "is_grasped", "ee_rest", "is_robot_static", "drawer_fraction", own} <= set(info)
+    target = u.handle_pose().p if task in ("open", "close") else u.obj.pose.p[0].numpy()
+    tcp = u.agent.tcp.pose.p[0].numpy()
+    assert info["tcp_obj_dist"] == pytest.approx(float(np.linalg.norm(tcp - target)), abs=1e-5)
+    # At the start nothing is done: place holds the object away from the goal, a drawer is at its far end.
+    assert info[own] is False and info["success"] is False
+    if task == "place":
+        assert info["is_grasped"] and info["tcp_obj_dist"] < 0.05
+    else:
+        assert info["tcp_obj_dist"] > 0.5  # the robot starts 1-2 m away
+    blind = env.step(np.zeros(13), observe=False)[4]
+    assert set(info) - {"reconfigure"} <= set(blind)

@@ -12,20 +12,6 @@ from incom.evaluate import env_seed, evaluate, markdown_table
 SCHEMA = {"task", "policy", "episodes_per_seed", "seeds", "mean", "std", "episodes", "wall_s"}
 
 
-@pytest.fixture
-def forward_policy(monkeypatch):
-    """A test_mlp whose chunk always drives action[0] = +1 (the fake reach then succeeds in 3-8 steps)."""
-    train_fakes.install(monkeypatch)
-    torch.manual_seed(0)
-    policy = train_fakes.MLPPolicy(train_fakes.MLPConfig())
-    last = policy.net[-1]
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.zero_()
-        last.bias.view(policy.config.horizon, -1)[:, 0] = 1.0
-    return policy.eval()
-
-
 def test_protocol_result_schema_and_rates(forward_policy):
     res = evaluate(forward_policy, "fake_reach", seeds=(0, 1), episodes=3, make_env=train_fakes.make_env)
     assert SCHEMA <= set(res)
@@ -146,6 +132,11 @@ def test_real_env_one_short_episode(monkeypatch):
                    make_env=lambda task, **kw: env)
     ep = res["episodes"][0]
     assert ep["steps"] == len(ep["actions"]) <= 10 and res["seeds"]["0"] in (0.0, 1.0)
+    # The scene's success terms reach the outcome (blind steps too: 7 of each chunk's 8 run unobserved).
+    out = ep["outcome"]
+    assert 0.0 < out["closest_tcp_obj_dist"] < 3.0 and out["grasped_ever"] is False and out["timed_out"]
+    assert out["ee_rest_at_end"] in (True, False) and out["lifted_ever"] is False
+    assert ep["failure"] in ("never_near", "no_grasp") and res["failures"] == {ep["failure"]: 1}
 
 
 def test_cli_set_overrides_inference_config_and_names_bad_keys(forward_policy, tmp_path):
@@ -159,3 +150,12 @@ def test_cli_set_overrides_inference_config_and_names_bad_keys(forward_policy, t
         cli_main(["--debug", *base, "--set", "nope=1"])
     with pytest.raises(ValueError, match="does not match the config"):  # architecture, not inference
         cli_main(["--debug", *base, "--set", "hidden=64"])
+
+
+def test_evaluation_makes_its_env_with_the_policys_sampling(forward_policy):
+    policy = forward_policy
+    calls = []
+    make_env = lambda task, **kw: calls.append(kw) or train_fakes.make_env(task, **kw)
+    evaluate(policy, "fake_reach", seeds=(0,), episodes=1, make_env=make_env)
+    assert calls == [{"n_points": policy.config.batch_spec().cloud_points,
+                      "sampling": policy.config.batch_spec().sampling}]

@@ -112,3 +112,18 @@ def test_morton_keys_group_by_sample_and_interleave():
     coords = torch.tensor([[1, 0, 0, 0], [0, 1, 1, 1], [0, 0, 0, 1], [0, 1, 0, 0]])
     order = torch.argsort(morton_keys(coords)).tolist()
     assert order == [2, 3, 1, 0]  # z-bit lowest, x-bit highest within a level; sample 1 last
+
+
+def test_fps_token_select_keeps_an_isolated_voxel_that_the_morton_cap_drops():
+    """A dense slab of voxels plus one voxel far from it (a small object beside large surfaces), cap 8."""
+    g = torch.Generator().manual_seed(0)
+    slab = torch.rand(1, 400, 3, generator=g) * torch.tensor([2.0, 2.0, 0.1])
+    pc = torch.cat((slab, torch.tensor([[[1.05, 3.05, 1.05]]])), dim=1)
+    rgb, mask = torch.rand(1, 401, 3, generator=g), torch.ones(1, 401, dtype=torch.bool)
+    near = lambda enc: bool(((enc(pc, rgb, mask)[0].pos[0] - pc[0, -1]).norm(dim=-1) < VS).any())
+    assert near(encoder(max_tokens=8, token_select="fps"))
+    assert not near(encoder(max_tokens=8, token_select="morton"))
+    fps = encoder(max_tokens=8, token_select="fps")(pc, rgb, mask)
+    assert all(level.mask.sum() == 8 for level in fps)
+    with pytest.raises(ValueError, match="token_select"):
+        encoder(token_select="random")

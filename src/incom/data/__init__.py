@@ -35,16 +35,17 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
     """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5s.
 
     Several LeRobot folders become a ``ConcatDataset`` of one reader each (the reader takes one root).
-    History, horizon, cameras and the point count come from ``config.batch_spec()`` (``cloud_points``: the
-    policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword arguments go to the
-    dataset constructor.
+    History, horizon, cameras, the point count and point sampling come from ``config.batch_spec()``
+    (``cloud_points``: the policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword
+    arguments go to the dataset constructor.
     """
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("make_dataset needs at least one path")
     spec = config.batch_spec()
     kwargs = {"history": spec.history, "horizon": spec.horizon, "cameras": spec.cameras,
-              "n_points": spec.cloud_points, "seed": getattr(config, "seed", 0), **kwargs}
+              "n_points": spec.cloud_points, "sampling": spec.sampling, "seed": getattr(config, "seed", 0),
+              **kwargs}
     lerobot = [p for p in paths if _is_lerobot(p)]
     if lerobot and len(lerobot) != len(paths):
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos "

@@ -37,7 +37,7 @@ from torch.utils.data import Dataset
 from incom.data.obs import depth_to_metres, subset_generator
 from incom.data.stats import RunningStats, check_finite
 from incom.data.windows import EpisodeIndex, split_item, split_window, window_bounds
-from incom.geometry import fuse_views
+from incom.geometry import PointSampling, fuse_views
 
 IMAGE_PREFIX, DEPTH_PREFIX = "observation.images.", "observation.depth."
 K_PREFIX, POSE_PREFIX = "observation.intrinsics.", "observation.cam_to_base."
@@ -128,10 +128,11 @@ class LeRobotDataset(Dataset):
 
     def __init__(self, root: str | Path, *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] | None = None, seed: int = 0, pad: str = "last",
-                 cache_episodes: int = 8):
+                 cache_episodes: int = 8, sampling: PointSampling | None = None):
         self.root = Path(root)
         self.info = _read_json(self.root / "meta" / "info.json")
         self.history, self.horizon, self.n_points, self.seed, self.pad = history, horizon, n_points, seed, pad
+        self.sampling = sampling or PointSampling()
         try:
             self.fps = float(self.info["fps"])
             self.features: dict = self.info["features"]
@@ -289,7 +290,7 @@ class LeRobotDataset(Dataset):
             sample.update({k: v.numpy() for k, v in fuse_views(
                 torch.from_numpy(sample["depth"]), torch.from_numpy(sample["intrinsics"]),
                 torch.from_numpy(sample["cam_to_base"]), self.n_points,
-                rgb=torch.from_numpy(sample["images"]),
+                rgb=torch.from_numpy(sample["images"]), sampling=self.sampling,
                 generator=subset_generator(self.seed, index, epoch)).items()})
         L = len(frames[ACTION])
         lo, hi = window_bounds(t, L, self.history, self.horizon)

@@ -31,6 +31,7 @@ from tqdm import tqdm
 from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged, resample_points, subset_generator
 from incom.data.stats import RunningStats, check_finite, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_item, split_window, window_bounds
+from incom.geometry import PointSampling
 
 # RecordEpisode's robot state row: root p, q, vel, ang vel, qpos, qvel
 ROOT_STATE = "env_states/articulations/fetch"
@@ -166,7 +167,8 @@ class ManiSkillH5Dataset(Dataset):
                  n_points: int = 1024, cameras: Sequence[str] = DEFAULT_CAMERAS, seed: int = 0,
                  min_episode_length: int = 1,
                  success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
-                 sample_cache_mb: float = 1024, default_root_pose: Sequence[float] | None = None):
+                 sample_cache_mb: float = 1024, default_root_pose: Sequence[float] | None = None,
+                 sampling: PointSampling | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; "
                              f"got {history}, {horizon}, {n_points}")
@@ -175,6 +177,7 @@ class ManiSkillH5Dataset(Dataset):
         self.files = find_h5_files(paths)
         self.history, self.horizon, self.n_points = history, horizon, n_points
         self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
+        self.sampling = sampling or PointSampling()
         self.min_episode_length, self.success_only = max(1, min_episode_length), success_only
         self.default_root_pose = (None if default_root_pose is None
                                   else np.asarray(default_root_pose, np.float64))
@@ -362,7 +365,7 @@ class ManiSkillH5Dataset(Dataset):
         out = self._sample(index)
         if epoch is None:
             return dict(out)  # new dict: callers may add keys; tensors are never written to
-        return resample_points(out, self.n_points, subset_generator(self.seed, index, epoch))
+        return resample_points(out, self.n_points, subset_generator(self.seed, index, epoch), self.sampling)
 
     def _sample(self, index: int) -> dict[str, torch.Tensor]:
         self._process_state()
@@ -389,7 +392,7 @@ class ManiSkillH5Dataset(Dataset):
             raise ValueError(f"{where}: cannot read, corrupt or truncated file ({ex})") from ex
         try:
             sample = convert_obs(raw, n_points=self.n_points, generator=subset_generator(self.seed, index),
-                                 cameras=self.cameras, root_pose=root)
+                                 cameras=self.cameras, root_pose=root, sampling=self.sampling)
         except ValueError as ex:
             raise ValueError(f"{where}: {ex}") from ex
         # checked per sample too, since stats loaded from a checkpoint never read the demos

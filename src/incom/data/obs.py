@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from incom.geometry import camera_to_base, fuse_views
+from incom.geometry import PointSampling, camera_to_base, fuse_views
 
 # MS-HAB / ManiSkill ``extra`` keys that are object or goal state (App. Observation Space: no target pose,
 # no grasp indicator). Matched exactly; PRIVILEGED_EXTRA_TOKENS catches other tasks' variants by substring.
@@ -80,24 +80,26 @@ def subset_generator(seed: int, index: int, epoch: int | None = None) -> torch.G
     return torch.Generator().manual_seed(int(np.random.SeedSequence(key).generate_state(1, np.uint64)[0]))
 
 
-def resample_points(sample: dict[str, torch.Tensor], n_points: int,
-                    generator: torch.Generator) -> dict[str, torch.Tensor]:
+def resample_points(sample: dict[str, torch.Tensor], n_points: int, generator: torch.Generator,
+                    sampling: PointSampling | None = None) -> dict[str, torch.Tensor]:
     """``sample`` (a new dict) with its point subset drawn again from its own depth, as ``convert_obs`` drew
     it; a sample without depth has no points to redraw and comes back as it is."""
     if "point_cloud" not in sample or "depth" not in sample:
         return dict(sample)
     return sample | fuse_views(sample["depth"], sample["intrinsics"], sample["cam_to_base"], n_points,
-                               rgb=sample["images"], generator=generator)
+                               rgb=sample["images"], sampling=sampling, generator=generator)
 
 
 def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator | None = None,
-                cameras: tuple[str, ...] = DEFAULT_CAMERAS, root_pose: Any = None) -> dict[str, np.ndarray]:
+                cameras: tuple[str, ...] = DEFAULT_CAMERAS, root_pose: Any = None,
+                sampling: PointSampling | None = None) -> dict[str, np.ndarray]:
     """A ManiSkill3 ``rgb+depth`` step (numpy or torch, optional leading batch dim 1) -> numpy schema fields.
 
     ``root_pose`` is the robot articulation root's world pose (``robot.pose``; (7,) p+wxyz or (4, 4)); None
     means identity, i.e. qpos[:3] is the base's world pose (our scenes; ManiSkill's tabletop/ReplicaCAD scenes
     move the root). Returns images (V,3,H,W) uint8, depth (V,H,W) metres, intrinsics (V,3,3), cam_to_base
-    (V,4,4), point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` and proprio (S,) =
+    (V,4,4), point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` (``sampling``) and proprio
+    (S,) =
     concat(qpos, qvel, non-privileged extra values in sorted key order).
     """
     agent = _get(raw, "agent", "")
@@ -131,7 +133,7 @@ def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator |
     }
     pts = fuse_views(torch.from_numpy(out["depth"]), torch.from_numpy(out["intrinsics"]),
                      torch.from_numpy(out["cam_to_base"]), n_points, rgb=torch.from_numpy(out["images"]),
-                     generator=generator)
+                     sampling=sampling, generator=generator)
     out.update({k: v.numpy() for k, v in pts.items()})
     out["proprio"] = np.concatenate([qpos.astype(np.float32), qvel.astype(np.float32).reshape(-1)]
                                     + [a for _, a in flatten_extra(extra)]).astype(np.float32)

@@ -53,11 +53,12 @@ def make_raw(task: str, *, render: bool = True, **kw):
 
 
 def make(task: str, *, seed: int | None = None, n_points: int = 1024, render: bool = True,
-         camera_size: int | None = None, **kw):
+         camera_size: int | None = None, sampling=None, **kw):
     """An :class:`IncomEnv` for a lite task ("pick", "HabLitePick-v0", ...) or ``"mshab:<task>/<subtask>"``.
 
     ``camera_size``: render every camera at S x S (ManiSkill's ``sensor_configs``) instead of its default
-    size, e.g. the size a policy reads, so nothing is rendered bigger only to be resized."""
+    size, e.g. the size a policy reads, so nothing is rendered bigger only to be resized. ``sampling``: the
+    policy's ``PointSampling`` (``BatchSpec.sampling``; None = uniform)."""
     from incom.envs.wrapper import IncomEnv
 
     if camera_size is not None:
@@ -71,7 +72,7 @@ def make(task: str, *, seed: int | None = None, n_points: int = 1024, render: bo
         raw, steps = make_mshab(task, render=render, **kw)
     else:
         raw, steps = make_raw(resolve_task(task), render=render, **kw), MAX_EPISODE_STEPS
-    env = IncomEnv(raw, n_points=n_points, render=render, max_episode_steps=steps)
+    env = IncomEnv(raw, n_points=n_points, render=render, max_episode_steps=steps, sampling=sampling)
     if seed is not None:
         env.reset(seed=seed)
     return env

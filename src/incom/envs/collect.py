@@ -7,7 +7,9 @@ under a temporary name and renamed when complete. ``.collect_progress.json`` rec
 Seeds are tried in order from ``--seed``; the kept demos are the first N successful seeds, whatever
 ``--workers``. ``--perturb S`` collects DART-style demos (``incom.envs.perturb``): executed actions carry
 base-velocity bursts, the recorded ``actions`` are the expert's, ``executed_actions`` what ran; the
-perturbation is stored in the h5 attrs and the progress file.
+perturbation is stored in the h5 attrs and the progress file. ``--hold N`` records N more expert steps past
+the first success (the expert holds still at rest), so the demos show what to do once the task is done:
+MS-HAB's episodes run to their length and its success wants the robot static at the end.
 """
 
 from __future__ import annotations
@@ -30,8 +32,11 @@ def episode_name(gym_id: str, seed: int) -> str:
 
 
 def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
-                perturb: BaseBursts | None = None) -> bool:
-    """Roll the expert out once on the raw ManiSkill env; write the episode if kept; return success."""
+                perturb: BaseBursts | None = None, hold: int = 0) -> bool:
+    """Roll the expert out once on the raw ManiSkill env; write the episode if kept; return success.
+
+    With ``hold`` > 0 the episode goes on for up to ``hold`` steps after the first success (fewer if the env
+    ends first); it is kept when it succeeded once, as MS-HAB's success-once metric counts it."""
     import h5py
     import numpy as np
     from mani_skill.utils.wrappers.record import RecordEpisode
@@ -47,13 +52,15 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
         expert = Expert(rec.unwrapped)
         if perturb is not None:
             perturb.reset(seed)
-        success, clean, executed = False, [], []
+        success, clean, executed, after = False, [], [], 0
         while True:
             clean.append(expert.act())
             executed.append(perturb(clean[-1]) if perturb is not None and expert.recoverable() else clean[-1])
             _, _, term, trunc, info = rec.step(executed[-1])
-            success = bool(info["success"])
-            if success or bool(term) or bool(trunc):
+            success = success or bool(info["success"])
+            after += success
+            # ManiSkill terminates on success: with ``hold`` only a failure or the time limit ends it early
+            if (success and after > hold) or (bool(term) and not success) or bool(trunc):
                 break
         keep = success or keep_all
         rec.flush_trajectory(save=keep)
@@ -73,7 +80,7 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
     return success
 
 
-def _load_progress(out: Path, gym_id: str, perturb: dict | None) -> dict[int, bool]:
+def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int) -> dict[int, bool]:
     path = out / PROGRESS
     if not path.exists():
         return {}
@@ -88,12 +95,16 @@ def _load_progress(out: Path, gym_id: str, perturb: dict | None) -> dict[int, bo
     if data.get("perturbation") != perturb:
         raise ValueError(f"{path}: folder was collected with perturbation {data.get('perturbation')}, "
                          f"now {perturb}; use another --out")
+    if data.get("hold", 0) != hold:
+        raise ValueError(f"{path}: folder was collected with --hold {data.get('hold', 0)}, now {hold}; "
+                         "use another --out")
     return {int(k): bool(v) for k, v in data.get("attempted", {}).items()}
 
 
-def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: dict | None) -> None:
+def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: dict | None,
+                   hold: int) -> None:
     tmp = out / f"{PROGRESS}.tmp"
-    tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb,
+    tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb, "hold": hold,
                                "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
     os.replace(tmp, out / PROGRESS)
 
@@ -101,16 +112,16 @@ def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: 
 _WORKER = {}
 
 
-def _worker_init(task: str, out: str, keep_all: bool, perturb: BaseBursts | None):
+def _worker_init(task: str, out: str, keep_all: bool, perturb: BaseBursts | None, hold: int):
     from incom.envs import GYM_IDS, make_raw
 
     _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all,
-                   perturb=perturb)
+                   perturb=perturb, hold=hold)
 
 
 def _worker_run(seed: int) -> tuple[int, bool]:
     w = _WORKER
-    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"], w["perturb"])
+    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"], w["perturb"], w["hold"])
 
 
 def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> bool:
@@ -127,21 +138,24 @@ def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> b
 
 def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
                   keep_all: bool = False, env=None, max_attempts: int | None = None,
-                  perturb: float = 0.0) -> dict:
+                  perturb: float = 0.0, hold: int = 0) -> dict:
     """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env
-    (1 worker). ``perturb`` > 0: DART-style base bursts of that std (``incom.envs.perturb.BaseBursts``)."""
+    (1 worker). ``perturb`` > 0: DART-style base bursts of that std (``incom.envs.perturb.BaseBursts``);
+    ``hold``: steps recorded past the first success (``run_episode``)."""
     from incom.envs import GYM_IDS, make_raw, resolve_task
 
     task = resolve_task(task)
     if episodes < 1 or workers < 1:
         raise ValueError(f"--episodes ({episodes}) and --workers ({workers}) must be >= 1")
+    if hold < 0:
+        raise ValueError(f"--hold must be >= 0, got {hold}")
     gym_id, out = GYM_IDS[task], Path(out)
     out.mkdir(parents=True, exist_ok=True)
     for stale in out.glob(".tmp_*"):  # leftovers of an interrupted episode: that seed is simply redone
         stale.unlink()
     bursts = BaseBursts(perturb) if perturb else None
     described = bursts.describe() if bursts else None
-    attempted = _load_progress(out, gym_id, described)
+    attempted = _load_progress(out, gym_id, described, hold)
     max_attempts = max_attempts or 5 * episodes + 10
     kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)
     bar = tqdm(total=episodes, initial=min(kept(), episodes), desc=f"collect {task}", unit="demo")
@@ -149,7 +163,7 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
 
     def record(s: int, ok: bool):
         attempted[s] = ok
-        _save_progress(out, gym_id, attempted, described)
+        _save_progress(out, gym_id, attempted, described, hold)
         bar.n = min(kept(), episodes)
         bar.set_postfix(tried=len(attempted), ok=sum(attempted.values()))
 
@@ -158,10 +172,10 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
         for s in todo:
             if not _needed(attempted, seed, episodes, keep_all):
                 break
-            record(s, run_episode(env, out, gym_id, s, keep_all, bursts))
+            record(s, run_episode(env, out, gym_id, s, keep_all, bursts, hold))
     else:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                                 initargs=(task, str(out), keep_all, bursts)) as pool:
+                                 initargs=(task, str(out), keep_all, bursts, hold)) as pool:
             running = set()
             while True:
                 while len(running) < workers and _needed(attempted, seed, episodes, keep_all):
@@ -175,13 +189,13 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
                 for f in done:
                     record(*f.result())
     bar.close()
-    _trim(out, gym_id, attempted, seed, episodes, keep_all, described)
+    _trim(out, gym_id, attempted, seed, episodes, keep_all, described, hold)
     return {"kept": min(kept(), episodes), "attempted": len(attempted),
             "successes": sum(attempted.values()), "out": str(out)}
 
 
 def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int, keep_all: bool,
-          perturb: dict | None) -> None:
+          perturb: dict | None, hold: int) -> None:
     """Parallel workers may finish a few episodes past the N-th kept seed; drop those so the result is the
     same as a single-worker run."""
     kept = sorted(s for s in attempted if s >= start and (attempted[s] or keep_all))
@@ -189,7 +203,7 @@ def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int
         for ext in (".h5", ".json"):
             (out / f"{episode_name(gym_id, s)}{ext}").unlink(missing_ok=True)
         del attempted[s]
-    _save_progress(out, gym_id, attempted, perturb)
+    _save_progress(out, gym_id, attempted, perturb, hold)
 
 
 def add_arguments(parser) -> None:
@@ -203,11 +217,14 @@ def add_arguments(parser) -> None:
     parser.add_argument("--perturb", type=float, default=0.0, metavar="STD",
                         help="DART-style demos: execute base-velocity bursts of this std (normalised units), "
                              "record the expert's action (incom.envs.perturb); 0 = off")
+    parser.add_argument("--hold", type=int, default=0, metavar="STEPS",
+                        help="record this many expert steps past the first success (the robot holding still "
+                             "at rest), so policies learn to stop; 0 = end at the first success")
 
 
 def main(args) -> int:
     stats = collect_demos(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                          keep_all=args.keep_all, perturb=args.perturb)
+                          keep_all=args.keep_all, perturb=args.perturb, hold=args.hold)
     print(f"kept {stats['kept']} demos ({stats['successes']} successes in {stats['attempted']} attempts) "
           f"in {stats['out']}")
     return 0 if stats["kept"] >= args.episodes else 1

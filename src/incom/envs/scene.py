@@ -268,6 +268,9 @@ class HabLiteEnv(BaseEnv):
                     "goal_pos_wrt_base": t(goal.p), "is_grasped": info["is_grasped"].reshape(1, 1).float()}
 
     def evaluate(self):
+        """Success plus the terms it is made of, per step (``incom.evaluate`` reads them to say why an episode
+        failed): ``tcp_obj_dist`` is tcp to the object centre (pick/place) or the handle (open/close), metres;
+        ``is_grasped`` is always the table object's (the observation's privileged flag)."""
         grasped = self.agent.is_grasping(self.obj, max_angle=30)
         qvel = self.agent.robot.get_qvel()
         static = bool((qvel[0, 3:-2].abs() <= 0.2).all() and (qvel[0, :3].abs() <= 0.05).all())
@@ -275,18 +278,25 @@ class HabLiteEnv(BaseEnv):
         ee_rest = float(np.linalg.norm(self.tcp_wrt_base().p - rest_tcp)) <= EE_REST_THRESH
         obj_p = self.obj.pose.p[0].cpu().numpy()
         frac = self.drawer_fraction()
+        target = self.handle_pose().p if self.subtask in ("open", "close") else obj_p
+        terms = {"tcp_obj_dist": float(np.linalg.norm(self.agent.tcp.pose.p[0].cpu().numpy() - target))}
         if self.subtask == "pick":
-            lifted = obj_p[2] >= self.obj_start_z + 0.05
+            lifted = bool(obj_p[2] >= self.obj_start_z + 0.05)
             ok = bool(grasped[0]) and lifted and ee_rest and static
+            terms["lifted"] = lifted
         elif self.subtask == "place":
-            at_goal = np.linalg.norm(obj_p - (self.goal_xyz + [0, 0, self.obj_half[2]])) <= GOAL_THRESH
+            at_goal = bool(np.linalg.norm(obj_p - (self.goal_xyz + [0, 0, self.obj_half[2]])) <= GOAL_THRESH)
             ok = bool(at_goal and not grasped[0] and ee_rest and static)  # MS-HAB also wants the arm back
+            terms["at_goal"] = at_goal
         elif self.subtask == "open":
             ok = frac >= 0.9
+            terms["articulation_open"] = ok  # MS-HAB's name for this term
         else:
             ok = frac <= 0.01
+            terms["articulation_closed"] = ok
         return {"success": torch.tensor([ok]), "is_grasped": grasped, "drawer_fraction": torch.tensor([frac]),
-                    "ee_rest": torch.tensor([ee_rest]), "is_robot_static": torch.tensor([static])}
+                "ee_rest": torch.tensor([ee_rest]), "is_robot_static": torch.tensor([static]),
+                **{k: torch.tensor([v]) for k, v in terms.items()}}
 
     def rest_tcp_wrt_base(self) -> np.ndarray:
         """The tcp position (base frame) at the rest posture, from forward kinematics (cached per process)."""

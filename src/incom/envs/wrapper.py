@@ -24,9 +24,10 @@ class IncomEnv:
     cameras: tuple[str, ...] = DEFAULT_CAMERAS
     blind_steps = True  # step(action, observe=False) skips rendering (evaluate.step_env)
 
-    def __init__(self, env, *, n_points: int = 1024, render: bool = True, max_episode_steps: int = 200):
+    def __init__(self, env, *, n_points: int = 1024, render: bool = True, max_episode_steps: int = 200,
+                 sampling=None):
         self.env = env
-        self.n_points = n_points
+        self.n_points, self.sampling = n_points, sampling
         self.render = render
         self.max_episode_steps = max_episode_steps
         self.generator = torch.Generator()
@@ -57,7 +58,7 @@ class IncomEnv:
         # The articulation root's world pose places the cameras in the base frame (MS-HAB's scenes move it).
         root = self.unwrapped.agent.robot.pose.raw_pose[0].cpu().numpy()
         return convert_obs(raw, n_points=self.n_points, generator=self.generator, cameras=self.cameras,
-                           root_pose=root)
+                           root_pose=root, sampling=self.sampling)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         raw, info = self.env.reset(seed=seed, options=options)

@@ -13,6 +13,7 @@ from incom.model.sparse_conv import SparseConv3d, SparseTensor, SubmanifoldConv3
 from incom.model.tokens import TokenSet
 
 _MORTON_BITS = 16
+TOKEN_SELECTS = ("morton", "fps")
 
 
 def _spread_bits(v: torch.Tensor) -> torch.Tensor:
@@ -29,6 +30,52 @@ def morton_keys(coords: torch.Tensor) -> torch.Tensor:
     s = coords[:, 1:] + (1 << (_MORTON_BITS - 1))
     code = (_spread_bits(s[:, 0]) << 2) | (_spread_bits(s[:, 1]) << 1) | _spread_bits(s[:, 2])
     return (coords[:, 0] << (3 * _MORTON_BITS)) | code
+
+
+def _padded_sites(coords: torch.Tensor, B: int, order: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, n_max) site indices of each sample in ``order`` (sites grouped by sample), and their validity."""
+    counts = torch.bincount(coords[:, 0], minlength=B)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(int(counts.max()), device=coords.device)
+    valid = slot[None, :] < counts[:, None]
+    return order[(starts[:, None] + slot).clamp(max=order.numel() - 1)], valid
+
+
+def _farthest_slots(pos: torch.Tensor, valid: torch.Tensor, k: int) -> torch.Tensor:
+    """(B, k) slots of (B, n, 3) positions chosen by batched farthest-point sampling from slot 0."""
+    B = pos.shape[0]
+    rows = torch.arange(B, device=pos.device)
+    dist = torch.full(valid.shape, float("inf"), device=pos.device).masked_fill(~valid, -1.0)
+    chosen = torch.zeros(B, k, dtype=torch.int64, device=pos.device)
+    for i in range(1, k):
+        d = ((pos - pos[rows, chosen[:, i - 1]][:, None]) ** 2).sum(-1)
+        dist = torch.minimum(dist, d.masked_fill(~valid, -1.0))
+        chosen[:, i] = dist.argmax(1)
+    return chosen
+
+
+def select_sites(coords: torch.Tensor, B: int, cap: int | None,
+                 mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, L) site indices of the tokens each sample keeps at one level (at most ``cap``), and their validity.
+
+    A sample with at most ``cap`` sites keeps them all, in key order; one over the cap keeps an evenly spaced
+    subset of its Morton order (``morton``) or a farthest-point subset of its sites (``fps``).
+    """
+    with torch.no_grad():
+        # Morton order is batch-major (as the sites are): each sample's sites stay together.
+        order = (torch.argsort(morton_keys(coords)) if mode == "morton"
+                 else torch.arange(coords.shape[0], device=coords.device))
+        sites, valid = _padded_sites(coords, B, order)
+        counts = valid.sum(1)
+        L = sites.shape[1] if cap is None else min(sites.shape[1], cap)
+        over = counts > L
+        if not bool(over.any()):
+            return sites[:, :L], valid[:, :L]
+        if mode == "fps":
+            slots = _farthest_slots(coords[sites][..., 1:].float(), valid, L)
+        else:
+            slots = torch.arange(L, device=coords.device)[None, :] * counts[:, None] // L  # ranks j * n / L
+        return torch.where(over[:, None], sites.gather(1, slots), sites[:, :L]), valid[:, :L]
 
 
 class SparseNormAct(nn.Module):
@@ -63,14 +110,20 @@ class SparsePointEncoder(nn.Module):
     Input features per point: rgb (or a constant 1 when ``use_rgb`` is False) + xyz offset inside its voxel
     in [-0.5, 0.5), mean-pooled per voxel. Stem = 3³ submanifold conv + residual block (level 0); then twice:
     norm/GELU + 2³ stride-2 conv + residual block. Each level: Linear + LayerNorm to ``out_dim``.
-    Token cap: a sample with more than ``max_tokens`` voxels at a level keeps an evenly spaced subset along
-    the Z-order (Morton) curve of its voxels, a deterministic, spatially spread, O(L log L) stand-in for
-    farthest-point sampling.
+    Token cap: a sample with more than ``max_tokens`` voxels at a level keeps, with ``token_select``
+    ``morton``, an evenly spaced subset along the Z-order (Morton) curve of its voxels (a cheap O(L log L)
+    stand-in for farthest-point sampling, which keeps dense regions dense), or with ``fps`` the voxels
+    chosen by farthest-point sampling over their centres, from the sample's first voxel in key order (every
+    region of the scene gets tokens, however few voxels it has: a small object among large surfaces).
     """
 
     def __init__(self, out_dim: int = 256, channels: tuple[int, int, int] = (32, 64, 128),
-                 voxel_size: float = 0.05, use_rgb: bool = True, max_tokens: int | None = 512):
+                 voxel_size: float = 0.05, use_rgb: bool = True, max_tokens: int | None = 512,
+                 token_select: str = "morton"):
         super().__init__()
+        if token_select not in TOKEN_SELECTS:
+            raise ValueError(f"token_select must be one of {TOKEN_SELECTS}, got {token_select!r}")
+        self.token_select = token_select
         if len(channels) != 3:
             raise ValueError(f"channels must have 3 entries (one per level), got {channels}")
         if not voxel_size > 0:
@@ -121,19 +174,8 @@ class SparsePointEncoder(nn.Module):
         return [self._tokens(x, proj) for x, proj in zip(levels, self.proj)]
 
     def _tokens(self, x: SparseTensor, proj: nn.Module) -> TokenSet:
-        """Pad one level to (B, L, out_dim), capping each sample at ``max_tokens`` (Morton-ordered subset)."""
-        B = x.batch_size
-        order = torch.argsort(morton_keys(x.coords))
-        counts = torch.bincount(x.coords[:, 0], minlength=B)
-        starts = torch.cumsum(counts, 0) - counts
-        L = int(counts.max())
-        if self.max_tokens is not None:
-            L = min(L, self.max_tokens)
-        slot = torch.arange(L, device=counts.device)
-        # Samples over the cap take ranks floor(j * n / L), evenly spread along the curve; others take 0..n-1.
-        rank = torch.where(counts[:, None] > L, slot[None, :] * counts[:, None] // L, slot[None, :])
-        valid = slot[None, :] < counts[:, None]
-        idx = order[(starts[:, None] + rank).clamp(max=order.numel() - 1)]  # (B, L) site indices
+        """Pad one level to (B, L, out_dim), capping each sample at ``max_tokens`` (``token_select``)."""
+        idx, valid = select_sites(x.coords, x.batch_size, self.max_tokens, self.token_select)
         feats = proj(x.feats[idx]) * valid[..., None]
         pos = (x.coords[idx][..., 1:].to(feats.dtype) + 0.5) * (self.voxel_size * x.stride) * valid[..., None]
         return TokenSet(feats, pos, valid)

@@ -14,12 +14,13 @@ from torch import nn
 
 from incom.batch import Batch, BatchSpec
 from incom.config import PolicyConfig, TypedConfig, ranged, replace
+from incom.geometry import PointSampling
 from incom.model.darm import DARM, DARMConfig
 from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import PREDICTIONS, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
-from incom.model.points import SparsePointEncoder
+from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
 from incom.model.posenc import PositionEncoder
 from incom.model.qformer import QFormerFusion
 from incom.model.tokens import TokenSet
@@ -33,13 +34,33 @@ DECODERS = ("dcfm", "shared", "sequential", "unidirectional", "dense")
 
 @dataclass
 class PointsConfig(TypedConfig):
+    """The point path: which pixels become points (``sampling()``, incom.geometry.PointSampling's fields) and
+    the sparse encoder. The defaults are the first releases' (uniform draw, Morton token cap), so an older
+    config keeps its meaning."""
+
     n_points: int = ranged(1024, lo=1)
+    max_depth: float = ranged(4.0, lo=0, lo_open=True)
+    min_z: float | None = None  # ground removal: drop points at or below this base-frame height (m)
+    crop: tuple[float, float, float, float, float, float] | None = None  # base-frame box x0 x1 y0 y1 z0 z1
+    sampler: str = "uniform"  # uniform | voxel | fps (PointSampling)
+    grid: float = ranged(0.02, lo=0, lo_open=True)  # voxel edge of the voxel / fps samplers (m)
+    token_select: str = "morton"  # which voxels a level keeps over max_tokens: morton | fps (points.py)
     voxel_size: float = ranged(0.05, lo=0, lo_open=True)
     channels: tuple[int, int, int] = ranged((32, 64, 128), lo=1)
     max_tokens: int | None = ranged(256, lo=1)
     use_rgb: bool = True
     # Training: each sample's point subset redrawn each epoch, seeded by (index, epoch) so resume stays exact.
     resample: bool = False
+
+    def __post_init__(self):
+        super().__post_init__()
+        self.sampling()  # checks sampler and crop now, not at the first frame
+        if self.token_select not in TOKEN_SELECTS:
+            raise ValueError(f"PointsConfig.token_select must be one of {TOKEN_SELECTS}, "
+                             f"got {self.token_select!r}")
+
+    def sampling(self) -> PointSampling:
+        return PointSampling(self.max_depth, self.min_z, self.crop, self.sampler, self.grid)
 
 
 @dataclass
@@ -108,7 +129,8 @@ class InComConfig(PolicyConfig):
         return dataclasses.replace(super().batch_spec(), needs_points=True,
                                    needs_point_rgb=self.points.use_rgb,
                                    needs_images=True, needs_camera_geometry=True,
-                                   image_size=self.vision.image_size, n_points=self.points.n_points)
+                                   image_size=self.vision.image_size, n_points=self.points.n_points,
+                                   sampling=self.points.sampling())
 
 
 PRESETS = {
@@ -149,7 +171,7 @@ class InComPolicy(Policy):
         self.vision = VisionEncoder(c.vision)
         self.points = SparsePointEncoder(out_dim=D, channels=c.points.channels,
                                          voxel_size=c.points.voxel_size, use_rgb=c.points.use_rgb,
-                                         max_tokens=c.points.max_tokens)
+                                         max_tokens=c.points.max_tokens, token_select=c.points.token_select)
         self.patch_proj = nn.ModuleList(nn.Sequential(nn.Linear(c.vision.hidden_size, D), nn.LayerNorm(D))
                                         for _ in range(3))
         pos = PositionEncoder(D)
@@ -194,10 +216,7 @@ class InComPolicy(Policy):
                                                 tuple(batch["images"].shape[-2:]))
         patch_mask = torch.ones(patch_pos.shape[:2], dtype=torch.bool, device=patch_pos.device)
         patches = [TokenSet(proj(f), patch_pos, patch_mask) for proj, f in zip(self.patch_proj, patch_levels)]
-        pts_mask = batch.get("point_mask")
-        if pts_mask is None:
-            pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
-        voxels = self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask)
+        voxels = self.voxel_tokens(batch)
         fused, align, attn = self.fusion(voxels, patches, with_losses)
 
         h, logits = self.idppm(norm["action_history"], norm["history_mask"], v_global)
@@ -221,6 +240,13 @@ class InComPolicy(Policy):
         glob = self._global_vector(proprio, h)
         return {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
                 "attn": attn}
+
+    def voxel_tokens(self, batch: Batch) -> list[TokenSet]:
+        """The sparse encoder's [S, M, D] token sets of the batch's points (the voxels that reach c)."""
+        pts_mask = batch.get("point_mask")
+        if pts_mask is None:
+            pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
+        return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask)
 
     def _placed(self, level: TokenSet) -> torch.Tensor:
         """A fused level's features, plus its voxels' position encodings with ``token_positions``."""
