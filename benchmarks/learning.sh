@@ -2,7 +2,8 @@
 # Learning curves (benchmarks/results/learning.md), by default on `close` at the quick start's budget: one training
 # run per (config, seed), two side by side at one thread each, 4 checkpoints; then success on held-out env seeds
 # (evaluation seed 1 = env seeds 100000-100019) and the curve figure from held-out demos (seeds 10000+).
-# TASK, DEMOS, HELDOUT, STEPS, N_DEMOS, HOLD (collect --hold), OUT, PLOT override the defaults.
+# TASK, DEMOS, HELDOUT, STEPS, N_DEMOS, HOLD (collect --hold), SAMPLE_CACHE_MB, OUT, PLOT override the
+# defaults.
 # Usage: bash benchmarks/learning.sh CONFIG SEED [CONFIG SEED ...]; CONFIG is one of the names below.
 # Resumable: a finished run, evaluation or curve point is not redone.
 set -euo pipefail
@@ -16,6 +17,7 @@ N_DEMOS=${N_DEMOS:-30}
 HOLD=${HOLD:-0}
 INCOM=.venv/bin/incom
 export OMP_NUM_THREADS=1
+mkdir -p "$OUT"
 [ -d "$DEMOS" ] || $INCOM collect --task "$TASK" --episodes "$N_DEMOS" --out "$DEMOS" --workers 2 --hold "$HOLD"
 [ -d "$HELDOUT" ] || $INCOM collect --task "$TASK" --episodes 10 --seed 10000 --out "$HELDOUT" --workers 2 \
   --hold "$HOLD"
@@ -38,7 +40,8 @@ train() {  # config seed
   [ -f "$run/checkpoints/$(printf step_%07d "$STEPS")/policy/config.json" ] && return 0
   # shellcheck disable=SC2046
   $INCOM train --data "$DEMOS" --preset tiny --out "$run" --steps "$STEPS" --batch-size 16 --lr 3e-4 --warmup 100 \
-    --save-every $((STEPS / 4)) --keep 10 --num-workers 0 --threads 1 --seed "$2" $(config_args "$1") $resume \
+    --save-every $((STEPS / 4)) --keep 10 --num-workers 0 --threads 1 --seed "$2" \
+    --sample-cache-mb "${SAMPLE_CACHE_MB:-1024}" $(config_args "$1") $resume \
     > "$run.log" 2>&1
 }
 

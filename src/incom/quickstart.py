@@ -18,6 +18,9 @@ import sys
 import time
 from pathlib import Path
 
+HOLD = {"pick": 30, "place": 30}  # MS-HAB's pick/place success wants the arm at rest and the robot static
+SAMPLE_CACHE_MB = 3000  # every sample of 50 demos (~0.26 MB each): later epochs skip decoding and fusion
+
 
 def cli(argv: list[str]) -> int:
     """One stage: the public command in its own process (its own threads, no import of the CLI here)."""
@@ -28,6 +31,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--steps", type=int, default=2400, help="training steps")
+    p.add_argument("--hold", type=int, default=None,
+                   help="collect --hold: steps recorded past the first success (default 30 for pick/place, "
+                        "whose success wants the robot still at the end; 0 for open/close)")
     p.add_argument("--perturb", type=float, default=0.0,
                    help="collect --perturb: DART base bursts (0 = clean demos)")
     p.add_argument("--flow-temperature", type=float, default=None,
@@ -55,11 +61,14 @@ def main(args) -> int:
     out = Path(args.out)
     demos, run, result = out / "demos", out / "run", out / "eval" / f"{args.task}.json"
     timings: dict[str, float] = {}
+    hold = args.hold if args.hold is not None else HOLD.get(args.task, 0)
     stage("collect", ["collect", "--task", args.task, "--episodes", str(args.demos), "--out", str(demos),
-                      "--workers", str(args.workers), "--perturb", str(args.perturb)], timings)
+                      "--workers", str(args.workers), "--perturb", str(args.perturb), "--hold", str(hold)],
+          timings)
     train = ["train", "--data", str(demos), "--preset", "tiny", "--out", str(run), "--steps", str(args.steps),
              "--batch-size", str(args.batch_size), "--lr", "3e-4", "--warmup", "100",
-             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0"]
+             "--save-every", str(max(1, args.steps // 4)), "--num-workers", "0",
+             "--sample-cache-mb", str(SAMPLE_CACHE_MB)]
     if args.flow_temperature is not None:
         train += ["--set", f"flow_temperature={args.flow_temperature}"]
     for item in args.set:

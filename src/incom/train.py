@@ -104,6 +104,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--keep", type=int, default=3, help="keep the newest K checkpoints")
     p.add_argument("--log-every", type=int, default=10)
     p.add_argument("--num-workers", type=int, default=2)
+    p.add_argument("--sample-cache-mb", type=float, default=None,
+                   help="h5 demos: each loader process keeps this many MB of finished samples (default "
+                        "1024); ~0.26 MB a sample with two 128² RGB-D cameras; later epochs skip decoding")
     add_threads_argument(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mixed-precision", choices=("no", "fp16", "bf16"), default=None,
@@ -181,7 +184,8 @@ def _match_dataset(policy, dataset, args, acc):
 
 def _build_dataset(args, config):
     from incom import data
-    dataset = data.make_dataset([Path(d) for d in args.data], config)
+    extra = {} if args.sample_cache_mb is None else {"sample_cache_mb": args.sample_cache_mb}
+    dataset = data.make_dataset([Path(d) for d in args.data], config, **extra)
     if not hasattr(dataset, "stats"):
         raise ValueError(f"dataset from {args.data} has no .stats() for normalisation")
     return dataset

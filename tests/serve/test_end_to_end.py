@@ -52,6 +52,7 @@ def test_cobot_magic_dataset_trains_20_steps_and_serves(tmp_path, name, one_thre
     with ServerThread(server) as t, PolicyClient("127.0.0.1", t.port) as c:
         assert c.metadata["layout"]["name"] == "cobot_magic" and c.metadata["action_dim"] == 16
         assert c.metadata["cameras"] == list(CAMS)
+        assert c.metadata["point_sampling"]["sampler"] == "uniform"  # how the server fuses depth
         reply = c.infer(obs, executed_actions=executed)  # no point_cloud sent: the server fuses depth
     actions = reply["actions"]
     assert actions.shape == (policy.config.horizon, 16) and np.isfinite(actions).all()

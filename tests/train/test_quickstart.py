@@ -30,7 +30,7 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     assert run(tmp_path) == 0
     assert [c[0] for c in calls] == ["collect", "train", "eval", "plot"]
     collect, train, evaluate = calls[:3]
-    assert collect[collect.index("--perturb") + 1] == "0.0"
+    assert collect[collect.index("--perturb") + 1] == "0.0" and collect[collect.index("--hold") + 1] == "0"
     assert not any("flow_temperature" in a for a in train) and "--resume" not in train  # the preset's
     assert evaluate[evaluate.index("--episodes") + 1] == "20"
     assert "success 25% over 20 episodes" in capsys.readouterr().out
@@ -42,6 +42,8 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     assert calls[1][-5:-1] == ["--set", "intent_token=false", "--set", "global_cond=true"]  # then --resume
     calls.clear()
     assert run(tmp_path, ["--flow-temperature", "0"]) == 0 and "flow_temperature=0.0" in calls[1]
+    calls.clear()
+    assert run(tmp_path, ["--task", "pick"]) == 0 and calls[0][calls[0].index("--hold") + 1] == "30"
 
 
 def test_failing_stage_is_named(tmp_path, monkeypatch):

@@ -15,6 +15,7 @@ refused unless allowed; with a token set, handshakes must carry it.
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import hmac
 import ipaddress
 import logging
@@ -83,6 +84,8 @@ class PolicyServer:
             # The input contract exactly as the policy declares it (incom.batch.BatchSpec).
             "image_size": None if self.spec.image_size is None else [self.spec.image_size] * 2,
             "n_points": self.spec.n_points,
+            # How the server fuses depth into points; a client sending its own cloud should select the same.
+            "point_sampling": dataclasses.asdict(self.spec.sampling),
             **{f"needs_{k}": getattr(self.spec, f"needs_{k}")
                for k in ("points", "point_rgb", "images", "depth", "camera_geometry")},
             "normalizer": policy.normalizer.stats(),

@@ -1,0 +1,83 @@
+"""The perfect-perception oracle (issue 25 item 4): a diagnostic only, never a shipped option.
+
+A policy trained and evaluated with the object's base-frame pose (obs/extra/obj_pose_wrt_base, privileged:
+every policy's own pipeline drops it) appended to its proprio. If this oracle cannot finish a task, what is
+missing is in the demos or the controller, not in perception. The env is state-only (the `mlp` floor reads
+no camera), so an evaluation takes seconds. Arguments after the subcommand go to `incom train` / `incom eval`.
+
+  python benchmarks/oracle.py train --data runs/pick/demos --policy mlp --out runs/pick/oracle \
+      --steps 2400 --batch-size 16 --lr 3e-4 --warmup 100 --num-workers 0 --threads 1 --seed 1
+  python benchmarks/oracle.py eval --run runs/pick/oracle --task pick --episodes 20 --seeds 1 --execute 4
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import torch
+
+import incom.data
+import incom.envs
+from incom.cli import main as cli_main
+from incom.data.maniskill_h5 import ManiSkillH5Dataset
+from incom.envs.wrapper import IncomEnv
+
+KEY = "obj_pose_wrt_base"
+
+
+class OracleDataset(ManiSkillH5Dataset):
+    """Demos whose proprio ends with the object's pose (7: xyz + wxyz) from the same step."""
+
+    @property
+    def proprio_dim(self) -> int:
+        return super().proprio_dim + 7
+
+    def _stat_parts(self, ep):
+        parts = super()._stat_parts(ep)
+        parts[f"obs/extra/{KEY}"] = self._file(ep.file)[ep.key][f"obs/extra/{KEY}"][:len(parts["actions"])]
+        return parts
+
+    def _load(self, index: int):
+        out = super()._load(index)
+        e, t = self.index.locate(index)
+        ep = self.episodes[e]
+        pose = torch.as_tensor(self._file(ep.file)[ep.key][f"obs/extra/{KEY}"][t], dtype=torch.float32)
+        out["proprio"] = torch.cat((out["proprio"], pose))
+        return out
+
+
+class OracleEnv(IncomEnv):
+    """The live env with the same pose appended (raw obs' ``extra`` still holds it)."""
+
+    @property
+    def proprio_dim(self) -> int:
+        return super().proprio_dim + 7
+
+    def convert(self, raw: dict) -> dict:
+        obs = super().convert(raw)
+        pose = raw["extra"][KEY]
+        pose = pose.cpu().numpy() if isinstance(pose, torch.Tensor) else np.asarray(pose)
+        return {**obs, "proprio": np.concatenate((obs["proprio"], pose.reshape(-1).astype(np.float32)))}
+
+
+def make_dataset(paths, config, **kwargs):
+    spec = config.batch_spec()
+    return OracleDataset(incom.data.find_h5_files(paths), history=spec.history, horizon=spec.horizon,
+                         cameras=spec.cameras, n_points=spec.cloud_points, seed=getattr(config, "seed", 0),
+                         **kwargs)
+
+
+def make_env(task: str, **_):
+    from incom.envs import MAX_EPISODE_STEPS, make_raw, resolve_task
+    return OracleEnv(make_raw(resolve_task(task), render=False), render=False,
+                     max_episode_steps=MAX_EPISODE_STEPS)
+
+
+def main() -> int:
+    incom.data.make_dataset, incom.envs.make = make_dataset, make_env
+    return cli_main(sys.argv[1:])
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
