@@ -30,6 +30,8 @@ config_args() {  # a name for each measured variant of today's tiny preset (benc
     no_pos) echo "--set token_positions=false" ;;  # perception tokens without their 3D position
     pts) echo "--set points.min_z=0.05 --set points.sampler=voxel" ;;  # ground removed, one point per 2 cm voxel
     mlp) echo "--policy mlp" ;;
+    act) echo "--policy act" ;;
+    dp) echo "--policy dp" ;;
     *) echo "unknown config $1" >&2; exit 2 ;;
   esac
 }
