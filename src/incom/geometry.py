@@ -95,16 +95,25 @@ def _one_per_voxel(pts: torch.Tensor, grid: float, generator: torch.Generator | 
 
 
 def farthest_points(pts: torch.Tensor, k: int, start: int = 0) -> torch.Tensor:
-    """Indices of ``k`` of (M, 3) points chosen greedily, each the farthest from those already chosen."""
+    """Indices of ``k`` of (M, 3) points chosen greedily, each the farthest from those already chosen.
+
+    numpy with preallocated buffers: one iteration per point is ~5x faster than the same loop in torch ops."""
     k = min(k, pts.shape[0])
-    chosen = torch.empty(k, dtype=torch.int64)
-    dist = torch.full((pts.shape[0],), float("inf"), dtype=pts.dtype)
+    x, y, z = (np.ascontiguousarray(c, dtype=np.float32) for c in pts.detach().cpu().numpy().T)
+    chosen = np.empty(k, np.int64)
+    dist = np.full(x.shape[0], np.inf, np.float32)
+    d, t = np.empty_like(dist), np.empty_like(dist)
     last = start
     for i in range(k):
         chosen[i] = last
-        dist = torch.minimum(dist, ((pts - pts[last]) ** 2).sum(dim=1))
+        np.subtract(x, x[last], out=d)
+        np.multiply(d, d, out=d)
+        for axis in (y, z):
+            np.subtract(axis, axis[last], out=t)
+            d += np.multiply(t, t, out=t)
+        np.minimum(dist, d, out=dist)
         last = int(dist.argmax())
-    return chosen
+    return torch.from_numpy(chosen)
 
 
 def _select(pts: torch.Tensor, n_points: int, sampling: PointSampling,
