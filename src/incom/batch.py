@@ -21,13 +21,15 @@ actions            (B, Tp, A)          float     training target only
 action_mask        (B, Tp)             bool      optional, True = real future action (False = padding)
 =================  ==================  ========  =============================================
 
-Every float field is finite with ``|x| <= MAX_ABS``.
+Every float field is finite with ``|x| <= MAX_ABS``. A batch may also carry a precomputed *point plan*, the
+sparse point encoder's index work for its clouds (``PLAN_PREFIX`` keys, integer tensors: the table in
+``incom.model.point_plan``); a pipeline adds it when the policy's ``BatchSpec.sample_plan`` asks for one.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import NoReturn
+from typing import NoReturn, Protocol
 
 import torch
 
@@ -48,6 +50,17 @@ DEFAULT_POINTS = 1024  # the cloud size pipelines fuse for a policy that fixes n
 DEFAULT_IMAGE_SIZE = 128  # the image side of example batches for a policy that fixes none
 EXAMPLE_PROPRIO = 32  # proprio size of example batches for a spec that takes any
 ROTATION_TOL = 1e-2  # calibrations written to a few decimals pass; scaled or sheared matrices do not
+PLAN_PREFIX = "point_plan/"  # the keys of a batch's point plan
+PLAN_POINTS = PLAN_PREFIX + "points"  # (2, P) (sample, point) of each valid point
+
+
+class SamplePlanner(Protocol):
+    """What a policy asks data pipelines to add to each sample (``BatchSpec.sample_plan``), and how to batch
+    such samples (a DataLoader ``collate_fn``)."""
+
+    def __call__(self, sample: Batch) -> Batch: ...
+
+    def collate(self, samples: list[Batch]) -> Batch: ...
 
 
 @dataclass(frozen=True)
@@ -58,7 +71,8 @@ class BatchSpec:
     are a plain ``PolicyConfig``'s (points + images). ``image_size`` / ``n_points`` are the sizes datasets,
     the evaluator and the server produce (``None``: the policy reads no such input, or takes any size);
     validation does not enforce them, since policies resize images and take any point count.
-    ``proprio_dim`` ``None`` means "any size".
+    ``proprio_dim`` ``None`` means "any size". ``sample_plan``: the per-sample index work the policy can take
+    precomputed (InCoM's sparse encoder: ``incom.model.point_plan.PointPlanner``), None for none.
     """
 
     action_dim: int
@@ -74,6 +88,7 @@ class BatchSpec:
     image_size: int | None = None
     n_points: int | None = None
     sampling: PointSampling = field(default_factory=PointSampling)  # which pixels a pipeline fuses to points
+    sample_plan: SamplePlanner | None = None
 
     def __post_init__(self):
         for name in ("image_size", "n_points"):
@@ -194,12 +209,41 @@ def _check_not_empty(batch: Batch, B: int) -> None:
               f"{torch.nonzero(n_valid == 0).flatten().tolist()}")
 
 
+def _check_plan(batch: Batch, B: int) -> None:
+    """A point plan's keys are index tensors, and it plans this batch's valid points, sample by sample."""
+    keys = [k for k in batch if k.startswith(PLAN_PREFIX)]
+    for key in keys:
+        t = batch[key]
+        if not isinstance(t, torch.Tensor) or t.is_floating_point() or t.is_complex():
+            got = t.dtype if isinstance(t, torch.Tensor) else type(t).__name__
+            _fail(key, f"must be an integer tensor (a point plan's indices), got {got}")
+    if keys:
+        _check_plan_points(batch, B)
+
+
+def _check_plan_points(batch: Batch, B: int) -> None:
+    """The plan's (sample, point) list counts as many points per sample as ``point_mask`` has valid."""
+    points, cloud = batch.get(PLAN_POINTS), batch.get("point_cloud")
+    if points is None:
+        _fail(PLAN_POINTS, "is missing from the batch's point plan")
+    if cloud is None or cloud.dim() != 3:
+        raise ValueError("batch carries a point plan but no (B, N, 3) point_cloud")
+    _check_shape(PLAN_POINTS, points, (2, None))
+    rows = points[0].long()
+    mask = batch.get("point_mask")
+    n_valid = mask.sum(1) if mask is not None else torch.full((B,), cloud.shape[1], device=cloud.device)
+    in_range = not rows.numel() or (int(rows.min()) >= 0 and int(rows.max()) < B)
+    if not in_range or not torch.equal(torch.bincount(rows, minlength=B).cpu(), n_valid.cpu()):
+        _fail(PLAN_POINTS, "does not plan this batch's valid points (a plan made for other points?)")
+
+
 def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int:
     """Raise ``ValueError`` naming the first bad field; return the batch size.
 
     Checks, in order: required fields (``spec.required``, + ``actions`` when ``train``), tensor types, a
     non-empty batch, then per field dtype, shape and values (finite, ``|x| <= MAX_ABS``, the range rules in
-    the module table). An empty point cloud is an error only where the spec needs points.
+    the module table). An empty point cloud is an error only where the spec needs points. A point plan's keys
+    must be integer tensors whose points are exactly the batch's valid ones, sample by sample.
     """
     if not isinstance(batch, dict):
         raise ValueError(f"batch must be a dict of tensors, got {type(batch).__name__}")  # noqa: TRY004  (contract)
@@ -219,6 +263,7 @@ def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int
             _VALUE_RULES.get(key, lambda t: None)(batch[key])
     if spec.needs_points:
         _check_not_empty(batch, B)
+    _check_plan(batch, B)
     return B
 
 

@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ts.add_argument("--after-epoch", action="store_true",
                     help="with --data: draw one epoch of batches before timing (the steady state of a run, "
                          "whose sample cache is warm after its first epoch)")
+    ts.add_argument("--no-point-plan", dest="point_plan", action="store_false",
+                    help="batches without the sparse encoder's per-sample index plan, so the step computes "
+                         "it (as every step did before issue 26); default: as incom train batches them")
     ts.add_argument("--repeats", type=int, default=10)
     ts.add_argument("--warmup", type=int, default=2)
     ts.add_argument("--threads", type=int, default=None,
@@ -259,7 +262,8 @@ def _policy_and_data(args):
     if args.data is None:
         policy.set_normalization(_plausible_stats(policy.config))
         return policy, None
-    dataset = data.make_dataset([Path(args.data)], policy.config)
+    planned = args.point_plan and policy.config.batch_spec().sample_plan is not None
+    dataset = data.make_dataset([Path(args.data)], policy.config, **({"plans": True} if planned else {}))
     dim = getattr(dataset, "proprio_dim", None)
     if dim not in (None, policy.config.proprio_dim) and "proprio_dim" not in overrides:  # as incom train does
         policy = make_policy(args.policy, args.preset, **{**overrides, "proprio_dim": dim})
@@ -268,18 +272,29 @@ def _policy_and_data(args):
     return policy, dataset
 
 
+def planned_batch(batch: dict, planner) -> dict:
+    """``batch`` as incom train hands it over: each sample planned alone (as its dataset does), collated."""
+    samples = [{k: v[i] for k, v in batch.items()} for i in range(batch["proprio"].shape[0])]
+    return planner.collate([planner(sample) for sample in samples])
+
+
 def _batches(policy, dataset, args):
-    """Endless (batch, ms spent waiting for it): one synthetic batch over and over, or --data's DataLoader."""
+    """Endless (batch, ms spent waiting for it): one synthetic batch over and over, or --data's DataLoader;
+    with the per-sample point plans incom train's batches carry (unless --no-point-plan)."""
+    from incom.train import ResumableBatchSampler, collate_fn
+
+    planner = policy.config.batch_spec().sample_plan if args.point_plan else None
     if dataset is None:
         batch = observation(policy, "cpu", args.batch_size, with_targets=True)
+        batch = batch if planner is None else planned_batch(batch, planner)
         while True:
             yield batch, 0.0
     from torch.utils.data import DataLoader
 
-    from incom.train import ResumableBatchSampler
-
     sampler = ResumableBatchSampler(len(dataset), args.batch_size, seed=0)  # endless, as incom train's
-    loader = iter(DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers))
+    collate = collate_fn(policy.config) if args.point_plan else None
+    loader = iter(DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers,
+                             collate_fn=collate))
     if args.after_epoch:
         from tqdm import tqdm
         for _ in tqdm(range(sampler.per_epoch), desc="first epoch (untimed)", leave=False):
@@ -381,6 +396,7 @@ def _profiled_step(policy, optimizer, batch) -> tuple[dict, dict]:
 
 def train_step_table(r: dict) -> str:
     source = f"--data {r['data']} ({r['num_workers']} workers)" if r["data"] else "one synthetic batch"
+    source += "" if r.get("point_plan", True) else ", no point plan"
     phases = (("loader_ms", "loader (wait for the batch)"), ("forward_ms", "forward (loss)"),
               ("backward_ms", "backward"), ("optimizer_ms", "optimiser (clip + Adam + zero_grad)"),
               ("step_ms", "step"))
@@ -423,7 +439,7 @@ def train_step_main(args) -> int:
             steps.append({"loader_ms": loader_ms, **phases})
     result = {"command": " ".join(sys.argv), "policy": args.policy, "preset": args.preset, "set": args.set,
               "batch_size": args.batch_size, "data": args.data, "num_workers": args.num_workers,
-              "after_epoch": args.after_epoch,
+              "after_epoch": args.after_epoch, "point_plan": args.point_plan,
               "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
               "torch": torch.__version__,
               "machine": {"processor": platform.processor(), "machine": platform.machine(),

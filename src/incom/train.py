@@ -185,10 +185,19 @@ def _match_dataset(policy, dataset, args, acc):
 def _build_dataset(args, config):
     from incom import data
     extra = {} if args.sample_cache_mb is None else {"sample_cache_mb": args.sample_cache_mb}
+    if config.batch_spec().sample_plan is not None:  # index work once per sample, kept in its cache
+        extra["plans"] = True
     dataset = data.make_dataset([Path(d) for d in args.data], config, **extra)
     if not hasattr(dataset, "stats"):
         raise ValueError(f"dataset from {args.data} has no .stats() for normalisation")
     return dataset
+
+
+def collate_fn(config):
+    """The DataLoader ``collate_fn`` for ``config``'s samples: its planner's (merging per-sample plans), else
+    None (``default_collate``)."""
+    planner = config.batch_spec().sample_plan
+    return None if planner is None else planner.collate
 
 
 def _scalars(loss: torch.Tensor, logs: dict) -> dict[str, float]:
@@ -333,7 +342,7 @@ def main(args: argparse.Namespace) -> int:
                                     acc.num_processes, epochs=resample)
     # A private generator keeps DataLoader's worker-seed draw off the global RNG that resume restores.
     loader = DataLoader(dataset, batch_sampler=sampler, num_workers=args.num_workers,
-                        pin_memory=acc.device.type == "cuda",
+                        collate_fn=collate_fn(policy.config), pin_memory=acc.device.type == "cuda",
                         generator=torch.Generator().manual_seed(args.seed * 1_000_003 + start))
     if state is not None:
         _restore_rng(state["rng"], acc, args.seed + start)

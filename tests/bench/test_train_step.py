@@ -32,7 +32,7 @@ def test_incom_tiny(tmp_path, capsys):
     assert result["policy"] == "incom" and result["preset"] == "tiny" and result["threads"] == 1
     assert {"vision", "points", "fusion", "idppm", "head"} <= set(result["modules"])
     check_modules(result, "incom")
-    assert result["loader_ms"] == 0 and result["torch"] == torch.__version__
+    assert result["loader_ms"] == 0 and result["torch"] == torch.__version__ and result["point_plan"]
     assert len(result["load_average_start"]) == 3 and result["machine"]["cpu_count"] >= 1
     for key in ("forward_ms", "backward_ms", "optimizer_ms"):
         assert result[key] > 0 and result["profiled_step"][key] > 0
@@ -58,6 +58,18 @@ def test_data_loader(tmp_path, monkeypatch):
     monkeypatch.setattr(type(ds), "__getitem__", lambda self, i: calls.append(i) or get(self, i))
     result = run(tmp_path, "--policy", "test_mlp", "--data", str(demos), "--after-epoch")
     assert result["after_epoch"] and len(calls) >= len(ds) // 2 * 2 + 2  # untimed epoch, then the timed step
+
+
+def test_batches_carry_the_plan_incom_train_gives_them_unless_told_not_to():
+    from types import SimpleNamespace
+
+    from incom.model.point_plan import PLAN_KEYS, batch_plan
+    policy = make_policy("incom", "tiny")
+    planned, plain = (next(bench._batches(policy, None, SimpleNamespace(batch_size=3, point_plan=flag)))[0]
+                      for flag in (True, False))
+    assert batch_plan(plain) is None and set(batch_plan(planned)) == set(PLAN_KEYS)
+    direct = policy.config.batch_spec().sample_plan.plan(plain["point_cloud"], plain["point_mask"])
+    assert all(torch.equal(planned[k], direct[k]) for k in PLAN_KEYS)
 
 
 def test_profiled_step_keeps_numerics():

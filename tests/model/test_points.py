@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from incom.model.points import SparsePointEncoder, morton_keys
+from incom.model.point_plan import morton_keys
+from incom.model.points import SparsePointEncoder
 from incom.model.tokens import TokenSet
 from incom.testing import random_batch
 

@@ -31,13 +31,16 @@ def _is_lerobot(path: Path) -> bool:
     return path.is_dir() and (path / "meta" / "info.json").is_file()
 
 
-def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> Dataset:
+def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: bool = False,
+                 **kwargs) -> Dataset:
     """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5s.
 
     Several LeRobot folders become a ``ConcatDataset`` of one reader each (the reader takes one root).
     History, horizon, cameras, the point count and point sampling come from ``config.batch_spec()``
     (``cloud_points``: the policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword
-    arguments go to the dataset constructor.
+    arguments go to the dataset constructor. ``plans``: each sample also carries the index plan the policy
+    asks for (``spec.sample_plan``; made once per sample, kept in the sample cache), so a DataLoader must
+    batch them with ``spec.sample_plan.collate``; off by default, since ``default_collate`` cannot.
     """
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
@@ -45,7 +48,7 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, **kwargs) -> 
     spec = config.batch_spec()
     kwargs = {"history": spec.history, "horizon": spec.horizon, "cameras": spec.cameras,
               "n_points": spec.cloud_points, "sampling": spec.sampling, "seed": getattr(config, "seed", 0),
-              **kwargs}
+              **({"sample_plan": spec.sample_plan} if plans else {}), **kwargs}
     lerobot = [p for p in paths if _is_lerobot(p)]
     if lerobot and len(lerobot) != len(paths):
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos "

@@ -34,6 +34,7 @@ import pyarrow.parquet as pq
 import torch
 from torch.utils.data import Dataset
 
+from incom.batch import SamplePlanner
 from incom.data.obs import depth_to_metres, subset_generator
 from incom.data.stats import RunningStats, check_finite
 from incom.data.windows import EpisodeIndex, split_item, split_window, window_bounds
@@ -123,16 +124,17 @@ class LeRobotDataset(Dataset):
     Items match ``ManiSkillH5Dataset``: batch-schema tensors without batch dim plus
     ``episode_index``/``step``. Video frames are found by timestamp (episode from_timestamp + frame timestamp)
     within ``0.25 / fps``. Decoded episodes are cached (``cache_episodes`` per camera stream) since training
-    revisits them.
+    revisits them. ``sample_plan``: as ``ManiSkillH5Dataset``'s.
     """
 
     def __init__(self, root: str | Path, *, history: int = 8, horizon: int = 8, n_points: int = 1024,
                  cameras: Sequence[str] | None = None, seed: int = 0, pad: str = "last",
-                 cache_episodes: int = 8, sampling: PointSampling | None = None):
+                 cache_episodes: int = 8, sampling: PointSampling | None = None,
+                 sample_plan: SamplePlanner | None = None):
         self.root = Path(root)
         self.info = _read_json(self.root / "meta" / "info.json")
         self.history, self.horizon, self.n_points, self.seed, self.pad = history, horizon, n_points, seed, pad
-        self.sampling = sampling or PointSampling()
+        self.sampling, self.sample_plan = sampling or PointSampling(), sample_plan
         try:
             self.fps = float(self.info["fps"])
             self.features: dict = self.info["features"]
@@ -297,7 +299,12 @@ class LeRobotDataset(Dataset):
         sample.update(split_window(frames[ACTION][lo:hi], t, L, self.history, self.horizon, pad=self.pad))
         out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
         out["episode_index"], out["step"] = torch.tensor(self.episodes[e]["episode_index"]), torch.tensor(t)
-        return out
+        if self.sample_plan is None:
+            return out
+        try:  # no sample cache here: the plan is made with the sample (by a DataLoader worker, if any)
+            return self.sample_plan(out)
+        except ValueError as ex:
+            raise ValueError(f"{self.root} episode {e} frame {t}: {ex}") from ex
 
     def stats(self) -> dict[str, np.ndarray]:
         """Action min/max and proprio mean/std over every frame (tabular columns only, no video decoding)."""

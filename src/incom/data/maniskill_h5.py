@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
+from incom.batch import SamplePlanner
 from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged, resample_points, subset_generator
 from incom.data.stats import RunningStats, check_finite, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_item, split_window, window_bounds
@@ -160,7 +161,9 @@ class ManiSkillH5Dataset(Dataset):
     then inflates each chunk once (``benchmarks/cache_speed.py`` on 30 demos: 2.4 ms/sample warm vs 31 ms with
     256 MB, 19 ms with no cache). ``sample_cache_mb`` bounds each process's cache of finished samples
     (decoded, fused into a point cloud): a sample is a pure function of its index, so later epochs skip
-    decoding and fusion; 0 turns it off.
+    decoding and fusion; 0 turns it off. ``sample_plan`` (a ``BatchSpec.sample_plan``): each sample also
+    carries the policy's index plan of its points, made once and cached with it (per epoch when its points
+    are redrawn); batch such samples with ``sample_plan.collate``.
     """
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8,
@@ -168,7 +171,7 @@ class ManiSkillH5Dataset(Dataset):
                  min_episode_length: int = 1,
                  success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
                  sample_cache_mb: float = 1024, default_root_pose: Sequence[float] | None = None,
-                 sampling: PointSampling | None = None):
+                 sampling: PointSampling | None = None, sample_plan: SamplePlanner | None = None):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; "
                              f"got {history}, {horizon}, {n_points}")
@@ -177,7 +180,7 @@ class ManiSkillH5Dataset(Dataset):
         self.files = find_h5_files(paths)
         self.history, self.horizon, self.n_points = history, horizon, n_points
         self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
-        self.sampling = sampling or PointSampling()
+        self.sampling, self.sample_plan = sampling or PointSampling(), sample_plan
         self.min_episode_length, self.success_only = max(1, min_episode_length), success_only
         self.default_root_pose = (None if default_root_pose is None
                                   else np.asarray(default_root_pose, np.float64))
@@ -365,7 +368,18 @@ class ManiSkillH5Dataset(Dataset):
         out = self._sample(index)
         if epoch is None:
             return dict(out)  # new dict: callers may add keys; tensors are never written to
-        return resample_points(out, self.n_points, subset_generator(self.seed, index, epoch), self.sampling)
+        generator = subset_generator(self.seed, index, epoch)
+        redrawn = resample_points(out, self.n_points, generator, self.sampling)
+        return self._planned(redrawn, f"sample {index} epoch {epoch}")
+
+    def _planned(self, sample: dict[str, torch.Tensor], where: str) -> dict[str, torch.Tensor]:
+        """``sample`` with the policy's index plan of its points, when it asked for one."""
+        if self.sample_plan is None:
+            return sample
+        try:
+            return self.sample_plan(sample)
+        except ValueError as ex:
+            raise ValueError(f"{where}: {ex}") from ex
 
     def _sample(self, index: int) -> dict[str, torch.Tensor]:
         self._process_state()
@@ -401,7 +415,7 @@ class ManiSkillH5Dataset(Dataset):
         sample.update(split_window(chunk, t, ep.length, self.history, self.horizon, pad=self.pad))
         out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
         out["episode_index"], out["step"] = torch.tensor(e), torch.tensor(t)
-        return out
+        return self._planned(out, where)
 
     # ------------------------------------------------------------------ statistics
     def stats(self, progress: bool = True) -> dict[str, np.ndarray]:

@@ -5,6 +5,8 @@ implementation. Voxels are addressed by an int64 key ``batch | x | y | z`` (16 b
 negative coordinates work). Neighbours are looked up in a dense int32 table over the batch's bounding box when
 it is small (the usual case; ~2x faster than a binary search), else with ``torch.searchsorted`` on the sorted
 keys; the kernel map is cached on the :class:`SparseTensor` so every submanifold conv at one level reuses it.
+The index work (:func:`voxel_map`, :func:`kernel_pairs`, :func:`cell_map`) is split from the products, so a
+caller can compute it ahead of the step (``incom.model.point_plan``) and hand it in through that cache.
 """
 
 from __future__ import annotations
@@ -28,8 +30,9 @@ MAX_BATCH = 1 << (63 - 3 * _BITS)
 class SparseTensor:
     """Features on occupied voxels. ``coords`` (L, 4) int64 = (batch, x, y, z) at this level's resolution.
 
-    ``stride`` is the voxel size relative to the base grid (1, 2, 4 ...). ``kmaps`` caches kernel maps for
-    these coords (shared by tensors with the same coords); never compare or print it.
+    ``stride`` is the voxel size relative to the base grid (1, 2, 4 ...). ``kmaps`` caches index maps of
+    these coords (shared by tensors with the same coords): kernel maps by kernel size, down-sampling maps by
+    ``(DOWN, stride)``, and whatever else a caller keys there; never compare or print it.
     """
 
     coords: torch.Tensor
@@ -78,17 +81,17 @@ def decode_keys(keys: torch.Tensor) -> torch.Tensor:
                         ((keys >> _BITS) & _MASK) - _OFFSET, (keys & _MASK) - _OFFSET), dim=1)
 
 
-def voxelize(points: torch.Tensor, feats: torch.Tensor, mask: torch.Tensor | None,
-             voxel_size: float) -> SparseTensor:
-    """Mean-pool unmasked (B, N, C) point features into occupied voxels ``floor(p / voxel_size)``.
+def voxel_map(points: torch.Tensor, mask: torch.Tensor | None,
+              voxel_size: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The occupied voxels ``floor(p / voxel_size)`` of the unmasked (B, N, 3) ``points``, and who is in each.
 
-    Sites come out sorted by key (batch-major). A sample with no valid point simply has no sites.
+    Returns (coords (L, 4) sorted by key (batch-major), points (2, P) = (sample, point) of each unmasked point
+    in ``mask.nonzero()`` order, inverse (P,) = its voxel, counts (L,) = points per voxel). A sample with no
+    valid point simply has no sites.
     """
     if points.dim() != 3 or points.shape[-1] != 3:
         raise ValueError(f"points must be (B, N, 3), got {tuple(points.shape)}")
     B, N = points.shape[:2]
-    if feats.dim() != 3 or feats.shape[:2] != (B, N):
-        raise ValueError(f"feats must be ({B}, {N}, C), got {tuple(feats.shape)}")
     if mask is None:
         mask = torch.ones(B, N, dtype=torch.bool, device=points.device)
     if mask.shape != (B, N) or mask.dtype != torch.bool:
@@ -96,14 +99,34 @@ def voxelize(points: torch.Tensor, feats: torch.Tensor, mask: torch.Tensor | Non
     if not voxel_size > 0:
         raise ValueError(f"voxel_size must be > 0, got {voxel_size}")
     b, n = mask.nonzero(as_tuple=True)
-    p, f = points[b, n], feats[b, n]
+    p = points[b, n]
     if not torch.isfinite(p).all():
         raise ValueError("points contain NaN or Inf at unmasked positions")
     xyz = torch.floor(p / voxel_size).to(torch.int64)
     keys, inverse = torch.unique(encode_keys(torch.cat((b[:, None], xyz), dim=1)), return_inverse=True)
-    counts = torch.bincount(inverse, minlength=keys.numel()).to(f.dtype)
-    pooled = f.new_zeros(keys.numel(), f.shape[1]).index_add_(0, inverse, f) / counts[:, None]
-    return SparseTensor(decode_keys(keys), pooled, stride=1, batch_size=B)
+    counts = torch.bincount(inverse, minlength=keys.numel())
+    return decode_keys(keys), torch.stack((b, n)), inverse, counts
+
+
+def pool_points(feats: torch.Tensor, points: torch.Tensor, inverse: torch.Tensor,
+                counts: torch.Tensor) -> torch.Tensor:
+    """(L, C) mean of the (B, N, C) point ``feats`` in each voxel of a :func:`voxel_map`."""
+    f = feats[points[0], points[1]]
+    pooled = f.new_zeros(counts.numel(), f.shape[1]).index_add_(0, inverse, f)
+    return pooled / counts.to(f.dtype)[:, None]
+
+
+def voxelize(points: torch.Tensor, feats: torch.Tensor, mask: torch.Tensor | None,
+             voxel_size: float) -> SparseTensor:
+    """Mean-pool unmasked (B, N, C) point features into occupied voxels ``floor(p / voxel_size)``.
+
+    Sites come out sorted by key (batch-major). A sample with no valid point simply has no sites.
+    """
+    if points.dim() == 3 and (feats.dim() != 3 or feats.shape[:2] != points.shape[:2]):
+        raise ValueError(f"feats must be ({points.shape[0]}, {points.shape[1]}, C), got {tuple(feats.shape)}")
+    coords, pts, inverse, counts = voxel_map(points, mask, voxel_size)
+    pooled = pool_points(feats, pts, inverse, counts)
+    return SparseTensor(coords, pooled, stride=1, batch_size=points.shape[0])
 
 
 def _kernel_offsets(kernel_size: int, device: torch.device) -> torch.Tensor:
@@ -152,28 +175,53 @@ def _lookup_sorted(coords: torch.Tensor, off: torch.Tensor) -> torch.Tensor:
 DENSE_TABLE_CELLS = 1 << 24  # 64 MB of int32 at most; beyond it the binary search is used
 
 
-def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
-    """Neighbour pairs of a submanifold conv, grouped by kernel offset (centre offset excluded).
+def kernel_pairs(coords: torch.Tensor, kernel_size: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """Neighbour pairs of a submanifold conv on (L, 4) ``coords``, grouped by kernel offset (centre excluded).
 
     Returns (in_idx, out_idx, counts): for offset k (dense order, centre skipped) the pairs are the slice
-    ``sum(counts[:k]) : sum(counts[:k + 1])``; feature ``in_idx`` contributes to site ``out_idx``. Cached
-    on ``x``.
+    ``sum(counts[:k]) : sum(counts[:k + 1])``, in ascending ``out_idx``; feature ``in_idx`` contributes to
+    site ``out_idx``.
     """
-    if kernel_size in x.kmaps:
-        return x.kmaps[kernel_size]
-    off = _kernel_offsets(kernel_size, x.coords.device)
+    off = _kernel_offsets(kernel_size, coords.device)
     off = off[(off != 0).any(dim=1)]
-    if x.coords.shape[0] == 0:
-        empty = x.coords.new_zeros(0)
+    if coords.shape[0] == 0:
+        empty = coords.new_zeros(0)
         return empty, empty, [0] * off.shape[0]
-    lo, hi = check_coords(x.coords)
-    nbr = _lookup_dense(x.coords, off, lo, hi, DENSE_TABLE_CELLS)
+    lo, hi = check_coords(coords)
+    nbr = _lookup_dense(coords, off, lo, hi, DENSE_TABLE_CELLS)
     if nbr is None:
-        nbr = _lookup_sorted(x.coords, off)
+        nbr = _lookup_sorted(coords, off)
     k_idx, out_idx = (nbr >= 0).nonzero(as_tuple=True)  # row-major: grouped by offset
     counts = torch.bincount(k_idx, minlength=off.shape[0]).tolist()
-    x.kmaps[kernel_size] = (nbr[k_idx, out_idx], out_idx, counts)
+    return nbr[k_idx, out_idx], out_idx, counts
+
+
+def kernel_map(x: SparseTensor, kernel_size: int) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
+    """:func:`kernel_pairs` of ``x.coords``, cached on ``x``."""
+    if kernel_size not in x.kmaps:
+        x.kmaps[kernel_size] = kernel_pairs(x.coords, kernel_size)
     return x.kmaps[kernel_size]
+
+
+DOWN = "down"  # SparseTensor.kmaps key (DOWN, stride): a down-sampling map of these coords
+
+
+def cell_map(coords: torch.Tensor, stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The stride-``stride`` cells of (L, 4) ``coords``: (cell coords (M, 4) sorted by key, out_idx (L,) =
+    each site's cell, tap (L,) = its position inside the cell, ``(x * s + y) * s + z``)."""
+    xyz = coords[:, 1:]
+    cell = torch.div(xyz, stride, rounding_mode="floor")
+    local = xyz - cell * stride  # position inside the cell = kernel tap, in [0, s)³
+    tap = (local[:, 0] * stride + local[:, 1]) * stride + local[:, 2]
+    keys, out_idx = torch.unique(encode_keys(torch.cat((coords[:, :1], cell), dim=1)), return_inverse=True)
+    return decode_keys(keys), out_idx, tap
+
+
+def down_map(x: SparseTensor, stride: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+    """:func:`cell_map` of ``x.coords`` and the index-map cache of the cells, cached on ``x``."""
+    if (DOWN, stride) not in x.kmaps:
+        x.kmaps[(DOWN, stride)] = (*cell_map(x.coords, stride), {})
+    return x.kmaps[(DOWN, stride)]
 
 
 def _init_weight(weight: torch.Tensor, bias: torch.Tensor | None, fan_in: int) -> None:
@@ -292,15 +340,10 @@ class SparseConv3d(nn.Module):
         if x.feats.shape[1] != self.in_ch:
             raise ValueError(f"SparseConv3d expects {self.in_ch} channels, got {x.feats.shape[1]}")
         s, K = self.stride, self.kernel_size ** 3
-        xyz = x.coords[:, 1:]
-        cell = torch.div(xyz, s, rounding_mode="floor")
-        local = xyz - cell * s  # position inside the cell = kernel tap, in [0, s)³
-        tap = (local[:, 0] * s + local[:, 1]) * s + local[:, 2]
-        keys, out_idx = torch.unique(encode_keys(torch.cat((x.coords[:, :1], cell), dim=1)),
-                                     return_inverse=True)
+        coords, out_idx, tap, kmaps = down_map(x, s)
         # Each (cell, tap) slot holds exactly one input voxel, so a copy (not a sum) builds the im2col matrix.
-        cols = x.feats.new_zeros(keys.numel() * K, self.in_ch).index_copy(0, out_idx * K + tap, x.feats)
-        out = cols.reshape(keys.numel(), K * self.in_ch) @ self.weight.reshape(K * self.in_ch, self.out_ch)
+        cols = x.feats.new_zeros(coords.shape[0] * K, self.in_ch).index_copy(0, out_idx * K + tap, x.feats)
+        out = cols.reshape(coords.shape[0], K * self.in_ch) @ self.weight.reshape(K * self.in_ch, self.out_ch)
         if self.bias is not None:
             out = out + self.bias
-        return SparseTensor(decode_keys(keys), out, x.stride * s, x.batch_size)
+        return SparseTensor(coords, out, x.stride * s, x.batch_size, kmaps)

@@ -20,6 +20,7 @@ from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import PREDICTIONS, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
+from incom.model.point_plan import PointPlanner, batch_plan
 from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
 from incom.model.posenc import PositionEncoder
 from incom.model.qformer import QFormerFusion
@@ -125,12 +126,14 @@ class InComConfig(PolicyConfig):
 
     def batch_spec(self) -> BatchSpec:
         """Points (+ colours with ``points.use_rgb``), images and the camera geometry DARM places patches
-        with; depth optional (patches without it sit at ``vision.fallback_depth``)."""
-        return dataclasses.replace(super().batch_spec(), needs_points=True,
-                                   needs_point_rgb=self.points.use_rgb,
+        with; depth optional (patches without it sit at ``vision.fallback_depth``). Samples may carry the
+        sparse encoder's index plan (``sample_plan``), made once per sample by the dataset."""
+        p = self.points
+        return dataclasses.replace(super().batch_spec(), needs_points=True, needs_point_rgb=p.use_rgb,
                                    needs_images=True, needs_camera_geometry=True,
-                                   image_size=self.vision.image_size, n_points=self.points.n_points,
-                                   sampling=self.points.sampling())
+                                   image_size=self.vision.image_size, n_points=p.n_points,
+                                   sampling=p.sampling(),
+                                   sample_plan=PointPlanner(p.voxel_size, p.max_tokens, p.token_select))
 
 
 PRESETS = {
@@ -242,11 +245,13 @@ class InComPolicy(Policy):
                 "attn": attn}
 
     def voxel_tokens(self, batch: Batch) -> list[TokenSet]:
-        """The sparse encoder's [S, M, D] token sets of the batch's points (the voxels that reach c)."""
+        """The sparse encoder's [S, M, D] token sets of the batch's points (the voxels that reach c), through
+        the batch's point plan when it carries one."""
         pts_mask = batch.get("point_mask")
         if pts_mask is None:
             pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
-        return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask)
+        return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask,
+                           plan=batch_plan(batch))
 
     def _placed(self, level: TokenSet) -> torch.Tensor:
         """A fused level's features, plus its voxels' position encodings with ``token_positions``."""
