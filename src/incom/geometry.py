@@ -97,7 +97,7 @@ def _one_per_voxel(pts: torch.Tensor, grid: float, generator: torch.Generator | 
 def farthest_points(pts: torch.Tensor, k: int, start: int = 0) -> torch.Tensor:
     """Indices of ``k`` of (M, 3) points chosen greedily, each the farthest from those already chosen.
 
-    numpy with preallocated buffers: one iteration per point is ~5x faster than the same loop in torch ops."""
+    numpy with preallocated buffers: one pass per chosen point, so per-op overhead (torch's) dominates."""
     k = min(k, pts.shape[0])
     x, y, z = (np.ascontiguousarray(c, dtype=np.float32) for c in pts.detach().cpu().numpy().T)
     chosen = np.empty(k, np.int64)
