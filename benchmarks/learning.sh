@@ -29,6 +29,8 @@ config_args() {  # a name for each measured variant of today's tiny preset (benc
     velocity) echo "--set flow_prediction=velocity" ;;  # the paper's v-prediction instead of x-prediction
     no_pos) echo "--set token_positions=false" ;;  # perception tokens without their 3D position
     pts) echo "--set points.min_z=0.05 --set points.sampler=voxel" ;;  # ground removed, one point per 2 cm voxel
+    fps_shift) echo "--set points.min_z=0.05 --set points.sampler=fps --set image_shift=4" ;;  # + DrQ shift
+    near) echo "--set points.min_z=0.05 --set points.sampler=fps --set image_shift=4 --set points.near_levels=2" ;;
     mlp) echo "--policy mlp" ;;
     act) echo "--policy act" ;;
     dp) echo "--policy dp" ;;

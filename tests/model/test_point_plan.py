@@ -47,6 +47,28 @@ def test_merged_per_sample_plans_equal_the_batch_plan(max_tokens, select):
     assert_plans_equal(per_sample(planner, pc, mask), direct)
 
 
+def test_near_levels_merge_too_and_keep_the_voxels_nearest_the_anchor():
+    pc, _, mask = cloud()
+    anchor = torch.tensor([[0.2, 0.1, 0.0], [-0.3, 0.0, 0.2], [0.0, 0.0, 0.0], [1.0, -1.0, 0.5]])
+    planner = PointPlanner(VS, 10, "morton", near_levels=2, anchor_dims=(1, 2, 3))
+    samples = [{"point_cloud": c, "point_mask": m, "proprio": torch.cat((torch.zeros(1), a))}
+               for c, m, a in zip(pc, mask, anchor)]
+    direct = planner.plan(pc, mask, anchor)
+    assert_plans_equal(batch_plan(planner.collate([planner(s) for s in samples])), direct)
+    for level in range(3):
+        coords, sites = direct[level_key("coords", level)], direct[level_key("tokens", level)]
+        centre = (coords[:, 1:].float() + 0.5) * VS * 2 ** level
+        for i in range(4):
+            d = (centre[coords[:, 0] == i] - anchor[i]).norm(dim=-1)
+            kept = (centre[sites[i]] - anchor[i]).norm(dim=-1)
+            if level < 2:  # nearest first, and no voxel left out is nearer
+                assert torch.equal(kept, kept.sort().values) and kept.max() <= d.sort().values[9] + 1e-6
+    with pytest.raises(ValueError, match="anchor"):
+        planner.plan(pc, mask)
+    with pytest.raises(ValueError, match="anchor_dims"):
+        PointPlanner(VS, 10, near_levels=1)
+
+
 def test_merging_sub_batches_of_any_size():
     pc, _, mask = cloud(B=5)
     planner = PointPlanner(VS, 16, "morton")

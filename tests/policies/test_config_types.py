@@ -106,7 +106,8 @@ def test_unknown_keys_are_errors_naming_the_key():
 
 def test_a_dict_for_a_nested_config_changes_only_its_keys():
     cfg = overridden('points={"n_points": 512}')
-    assert cfg.points == PointsConfig(n_points=512, channels=(16, 32, 64), max_tokens=32, voxel_size=0.06)
+    assert cfg.points == PointsConfig(n_points=512, channels=(16, 32, 64), max_tokens=32, voxel_size=0.06,
+                                      anchor_dims=(30, 31, 32))
 
 
 @pytest.mark.parametrize("build, field", [

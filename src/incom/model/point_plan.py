@@ -110,15 +110,18 @@ def _capped_sites(coords: torch.Tensor, sites: torch.Tensor, valid: torch.Tensor
     return torch.where(over[:, None], sites.gather(1, slots), sites[:, :L])
 
 
-def select_sites(coords: torch.Tensor, B: int, cap: int | None,
-                 mode: str) -> tuple[torch.Tensor, torch.Tensor]:
+def select_sites(coords: torch.Tensor, B: int, cap: int | None, mode: str,
+                 near: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """(B, L) site indices of the tokens each sample keeps at one level (at most ``cap``), and their validity.
 
     A sample with at most ``cap`` sites keeps them all, in key order; one over the cap keeps an evenly spaced
-    subset of its Morton order (``morton``) or a farthest-point subset of its sites (``fps``). Padding slots
-    hold 0, so a batch's selection equals its samples' selections merged (``collate``).
+    subset of its Morton order (``morton``) or a farthest-point subset of its sites (``fps``). ``near``
+    (B, 3), the anchor in voxel units of this level: instead, the ``cap`` sites nearest it, nearest first.
+    Padding slots hold 0, so a batch's selection equals its samples' selections merged (``collate``).
     """
     with torch.no_grad():
+        if near is not None:
+            return _nearest_sites(coords, B, cap, near)
         # Morton order is batch-major (as the sites are): each sample's sites stay together.
         order = (torch.argsort(morton_keys(coords)) if mode == "morton"
                  else torch.arange(coords.shape[0], device=coords.device))
@@ -126,6 +129,18 @@ def select_sites(coords: torch.Tensor, B: int, cap: int | None,
         L = sites.shape[1] if cap is None else min(sites.shape[1], cap)
         kept = _capped_sites(coords, sites, valid, L, mode)
         return torch.where(valid[:, :L], kept, 0), valid[:, :L]
+
+
+def _nearest_sites(coords: torch.Tensor, B: int, cap: int | None,
+                   near: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``select_sites`` by distance from voxel centres to each sample's anchor (voxel units)."""
+    b = coords[:, 0]
+    dist = (coords[:, 1:].to(near.dtype) + 0.5 - near[b]).norm(dim=-1)
+    order = torch.argsort(dist, stable=True)
+    order = order[torch.argsort(b[order], stable=True)]  # samples in order, each nearest first
+    sites, valid = _padded_sites(coords, B, order)
+    L = sites.shape[1] if cap is None else min(sites.shape[1], cap)
+    return torch.where(valid[:, :L], sites[:, :L], 0), valid[:, :L]
 
 
 # --- the plan of a batch -----------------------------------------------------------------------------------
@@ -168,11 +183,15 @@ class PointPlanner:
 
     ``plan`` works on the float32 points the encoder sees (``InComPolicy`` casts them so); a plan made from
     other points gives other voxels, so a batch's plan must come from its own ``point_cloud``.
+    ``near_levels``: the finest this many levels keep the tokens nearest an anchor (the gripper's base-frame
+    position, proprio entries ``anchor_dims``) instead of ``token_select``'s; the coarser ones keep the scene.
     """
 
     voxel_size: float
     max_tokens: int | None
     token_select: str = "morton"
+    near_levels: int = 0
+    anchor_dims: tuple[int, ...] | None = None
 
     def __post_init__(self):
         if self.token_select not in TOKEN_SELECTS:
@@ -181,28 +200,52 @@ class PointPlanner:
             raise ValueError(f"voxel_size must be > 0, got {self.voxel_size}")
         if self.max_tokens is not None and self.max_tokens < 1:
             raise ValueError(f"max_tokens must be >= 1 or None, got {self.max_tokens}")
+        if not 0 <= self.near_levels <= LEVELS:
+            raise ValueError(f"near_levels must be in [0, {LEVELS}], got {self.near_levels}")
+        if self.near_levels and (self.anchor_dims is None or len(self.anchor_dims) != 3):
+            raise ValueError("near_levels > 0 needs anchor_dims: the 3 proprio entries of the gripper's "
+                             f"base-frame position, got {self.anchor_dims}")
 
     @property
     def token_key(self) -> tuple:
         """Where a SparseTensor's index-map cache keeps its kept token sites."""
-        return ("tokens", self.max_tokens, self.token_select)
+        return ("tokens", self.max_tokens, self.token_select, self.near_levels)
 
-    def plan(self, point_cloud: torch.Tensor, point_mask: torch.Tensor | None) -> Batch:
-        """The plan (module table) of a (B, N, 3) cloud and its (B, N) mask (None: every point valid)."""
+    def anchor(self, proprio: torch.Tensor | None) -> torch.Tensor | None:
+        """(B, 3) anchor of a (B, P) raw proprio (None when no level is near-selected)."""
+        if not self.near_levels:
+            return None
+        if proprio is None:
+            raise ValueError("near_levels > 0 selects tokens near the gripper: the batch needs its proprio")
+        if proprio.shape[-1] <= max(self.anchor_dims):
+            raise ValueError(f"anchor_dims {self.anchor_dims} lie outside the proprio's {proprio.shape[-1]} "
+                             "entries")
+        return proprio[..., list(self.anchor_dims)].float()
+
+    def plan(self, point_cloud: torch.Tensor, point_mask: torch.Tensor | None,
+             anchor: torch.Tensor | None = None) -> Batch:
+        """The plan (module table) of a (B, N, 3) cloud and its (B, N) mask (None: every point valid);
+        ``anchor`` (B, 3) in metres, needed with ``near_levels``."""
         mask = check_cloud(point_cloud, point_mask)
+        B = point_cloud.shape[0]
+        if self.near_levels and (anchor is None or anchor.shape != (B, 3)):
+            raise ValueError(f"near_levels > 0 needs a ({B}, 3) anchor, got "
+                             f"{None if anchor is None else tuple(anchor.shape)}")
         with torch.no_grad():
             coords, points, inverse, counts = voxel_map(point_cloud, mask, self.voxel_size)
             plan = {PLAN_POINTS: points, POINT_VOXEL: inverse, VOXEL_POINTS: counts}
             for level in range(LEVELS):
-                plan |= self._level(coords, point_cloud.shape[0], level)
+                near = (anchor.to(point_cloud.device) / (self.voxel_size * STRIDE ** level)
+                        if level < self.near_levels else None)
+                plan |= self._level(coords, B, level, near)
                 if level + 1 < LEVELS:
                     coords, out_idx, tap = cell_map(coords, STRIDE)
                     plan[level_key("down", level)] = torch.stack((out_idx, tap))
         return plan
 
-    def _level(self, coords: torch.Tensor, B: int, level: int) -> Batch:
+    def _level(self, coords: torch.Tensor, B: int, level: int, near: torch.Tensor | None) -> Batch:
         in_idx, out_idx, counts = kernel_pairs(coords, KERNEL)
-        sites, valid = select_sites(coords, B, self.max_tokens, self.token_select)
+        sites, valid = select_sites(coords, B, self.max_tokens, self.token_select, near)
         return {level_key("coords", level): coords, level_key("pairs", level): torch.stack((in_idx, out_idx)),
                 level_key("offset_pairs", level): torch.tensor(counts, device=coords.device),
                 level_key("tokens", level): sites, level_key("token_mask", level): valid}
@@ -216,7 +259,9 @@ class PointPlanner:
         if mask is not None and not bool(mask.any()):
             raise ValueError("point_cloud is empty (no point with point_mask True)")
         cloud = sample["point_cloud"].float()[None]
-        plan = self.plan(cloud, None if mask is None else mask[None])
+        proprio = sample.get("proprio")
+        anchor = self.anchor(None if proprio is None else proprio[None])
+        plan = self.plan(cloud, None if mask is None else mask[None], anchor)
         return {**sample, **{k: _compact(v) for k, v in plan.items()}}
 
     @staticmethod
@@ -258,6 +303,8 @@ class PointPlanner:
     def sites(self, x: SparseTensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``select_sites`` of one level, cached on ``x`` (a planned tensor has it already)."""
         if self.token_key not in x.kmaps:
+            if self.near_levels:
+                raise ValueError("near_levels > 0: token sites come from a plan made with the anchor")
             x.kmaps[self.token_key] = select_sites(x.coords, x.batch_size, self.max_tokens, self.token_select)
         return x.kmaps[self.token_key]
 

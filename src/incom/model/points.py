@@ -54,18 +54,21 @@ class SparsePointEncoder(nn.Module):
     stand-in for farthest-point sampling, which keeps dense regions dense), or with ``fps`` the voxels
     chosen by farthest-point sampling over their centres, from the sample's first voxel in key order (every
     region of the scene gets tokens, however few voxels it has: a small object among large surfaces).
+    The finest ``near_levels`` levels instead keep the voxels nearest the gripper (``PointPlanner``).
     """
 
     def __init__(self, out_dim: int = 256, channels: tuple[int, int, int] = (32, 64, 128),
                  voxel_size: float = 0.05, use_rgb: bool = True, max_tokens: int | None = 512,
-                 token_select: str = "morton"):
+                 token_select: str = "morton", near_levels: int = 0,
+                 anchor_dims: tuple[int, ...] | None = None):
         super().__init__()
         if token_select not in TOKEN_SELECTS:
             raise ValueError(f"token_select must be one of {TOKEN_SELECTS}, got {token_select!r}")
         self.token_select = token_select
         if len(channels) != 3:
             raise ValueError(f"channels must have 3 entries (one per level), got {channels}")
-        self.planner = PointPlanner(voxel_size, max_tokens, token_select)  # checks both; no weights, no state
+        # Checks its settings; no weights, no state.
+        self.planner = PointPlanner(voxel_size, max_tokens, token_select, near_levels, anchor_dims)
         self.out_dim, self.voxel_size = out_dim, voxel_size
         self.use_rgb, self.max_tokens = use_rgb, max_tokens
         c0, c1, c2 = channels
@@ -87,11 +90,13 @@ class SparsePointEncoder(nn.Module):
         return point_mask
 
     def forward(self, point_cloud: torch.Tensor, point_rgb: torch.Tensor | None,
-                point_mask: torch.Tensor | None, plan: Batch | None = None) -> list[TokenSet]:
-        """``plan``: the batch's precomputed point plan (``PointPlanner``), None to compute it here."""
+                point_mask: torch.Tensor | None, plan: Batch | None = None,
+                anchor: torch.Tensor | None = None) -> list[TokenSet]:
+        """``plan``: the batch's precomputed point plan (``PointPlanner``), None to compute it here (with
+        ``anchor``, (B, 3) metres, when ``near_levels``)."""
         mask = self._check(point_cloud, point_rgb, point_mask)
         if plan is None:
-            plan = self.planner.plan(point_cloud, mask)
+            plan = self.planner.plan(point_cloud, mask, anchor)
         scaled = point_cloud / self.voxel_size
         offset = scaled - torch.floor(scaled) - 0.5  # padding rows are computed but the plan drops them
         base = point_rgb.to(point_cloud.dtype) if self.use_rgb else torch.ones_like(point_cloud[..., :1])

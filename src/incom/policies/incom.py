@@ -46,6 +46,10 @@ class PointsConfig(TypedConfig):
     sampler: str = "uniform"  # uniform | voxel | fps (PointSampling)
     grid: float = ranged(0.02, lo=0, lo_open=True)  # voxel edge of the voxel / fps samplers (m)
     token_select: str = "morton"  # which voxels a level keeps over max_tokens: morton | fps (points.py)
+    # The finest this many levels keep the max_tokens voxels nearest the gripper instead (Act3D's fine
+    # tokens around the current position); anchor_dims: the proprio's gripper position in the base frame.
+    near_levels: int = ranged(0, lo=0, hi=3)
+    anchor_dims: tuple[int, int, int] | None = ranged(None, lo=0)
     voxel_size: float = ranged(0.05, lo=0, lo_open=True)
     channels: tuple[int, int, int] = ranged((32, 64, 128), lo=1)
     max_tokens: int | None = ranged(256, lo=1)
@@ -56,6 +60,7 @@ class PointsConfig(TypedConfig):
     def __post_init__(self):
         super().__post_init__()
         self.sampling()  # checks sampler and crop now, not at the first frame
+        PointPlanner(self.voxel_size, self.max_tokens, self.token_select, self.near_levels, self.anchor_dims)
         if self.token_select not in TOKEN_SELECTS:
             raise ValueError(f"PointsConfig.token_select must be one of {TOKEN_SELECTS}, "
                              f"got {self.token_select!r}")
@@ -118,6 +123,10 @@ class InComConfig(PolicyConfig):
                                      ("flow_prediction", self.flow_prediction, PREDICTIONS)):
             if value not in allowed:
                 raise ValueError(f"InComConfig.{name} must be one of {allowed}, got {value!r}")
+        anchor = self.points.anchor_dims  # checked where it is read: a preset's suits its own proprio only
+        if self.points.near_levels and max(anchor) >= self.proprio_dim:
+            raise ValueError(f"InComConfig.points.anchor_dims {anchor} lie outside the proprio's "
+                             f"{self.proprio_dim} entries")
         if self.proprio_dims is not None:
             bad = [i for i in self.proprio_dims if not 0 <= i < self.proprio_dim]
             if bad or not self.proprio_dims or len(set(self.proprio_dims)) != len(self.proprio_dims):
@@ -133,8 +142,11 @@ class InComConfig(PolicyConfig):
                                    needs_images=True, needs_camera_geometry=True,
                                    image_size=self.vision.image_size, n_points=p.n_points,
                                    sampling=p.sampling(),
-                                   sample_plan=PointPlanner(p.voxel_size, p.max_tokens, p.token_select))
+                                   sample_plan=PointPlanner(p.voxel_size, p.max_tokens, p.token_select,
+                                                            p.near_levels, p.anchor_dims))
 
+
+FETCH_TCP_XYZ = (30, 31, 32)  # Fetch's proprio: qpos 15, qvel 15, then tcp_pose_wrt_base (xyz, quaternion)
 
 PRESETS = {
     # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to
@@ -146,10 +158,12 @@ PRESETS = {
              "intent_token": False, "flow_prediction": "sample", "flow_temperature": 0.6,
              "vision": VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4),
                                     image_size=84, finetune="full"),
-             "points": PointsConfig(channels=(16, 32, 64), max_tokens=32, voxel_size=0.06)},
+             "points": PointsConfig(channels=(16, 32, 64), max_tokens=32, voxel_size=0.06,
+                                    anchor_dims=FETCH_TCP_XYZ)},
     # Paper App. "Policy Implementation Details": DINOv2-base + rsLoRA, 256-d, 4 blocks x 8 heads, H = Tp = 8.
     "paper": {"dim": 256, "proprio_dim": 37, "vision": PAPER_VISION,
-              "points": PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04)},
+              "points": PointsConfig(channels=(64, 128, 256), max_tokens=512, voxel_size=0.04,
+                                     anchor_dims=FETCH_TCP_XYZ)},
 }
 
 
@@ -174,7 +188,8 @@ class InComPolicy(Policy):
         self.vision = VisionEncoder(c.vision)
         self.points = SparsePointEncoder(out_dim=D, channels=c.points.channels,
                                          voxel_size=c.points.voxel_size, use_rgb=c.points.use_rgb,
-                                         max_tokens=c.points.max_tokens, token_select=c.points.token_select)
+                                         max_tokens=c.points.max_tokens, token_select=c.points.token_select,
+                                         near_levels=c.points.near_levels, anchor_dims=c.points.anchor_dims)
         self.patch_proj = nn.ModuleList(nn.Sequential(nn.Linear(c.vision.hidden_size, D), nn.LayerNorm(D))
                                         for _ in range(3))
         pos = PositionEncoder(D)
@@ -250,8 +265,10 @@ class InComPolicy(Policy):
         pts_mask = batch.get("point_mask")
         if pts_mask is None:
             pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
-        return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask,
-                           plan=batch_plan(batch))
+        plan = batch_plan(batch)
+        anchor = None if plan is not None else self.points.planner.anchor(batch.get("proprio"))
+        return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask, plan=plan,
+                           anchor=anchor)
 
     def _placed(self, level: TokenSet) -> torch.Tensor:
         """A fused level's features, plus its voxels' position encodings with ``token_positions``."""
