@@ -82,8 +82,12 @@ def build_scheduler(optimizer: torch.optim.Optimizer, steps: int, warmup: int = 
 
 
 def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
-    """Adam (the paper's), multi-tensor (foreach) update: one kernel per op for all parameters."""
-    return torch.optim.Adam(list(params), lr=lr, foreach=True)
+    """Adam (the paper's): the fused update (one kernel for all of it) on CPU and CUDA, where torch has
+    one, else multi-tensor (foreach); same arithmetic, same state dict."""
+    params = list(params)
+    if params and all(p.device.type in ("cpu", "cuda") for p in params):
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    return torch.optim.Adam(params, lr=lr, foreach=True)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -101,7 +101,7 @@ def test_flow_loss_weighs_every_element_equally_and_respects_mask():
 
 
 def test_cached_attention_equals_nn_multihead_attention():
-    from incom.model.dcfm import attend, project_kv
+    from incom.model.dcfm import attend, attend_folded, project_kv, self_attend
 
     torch.manual_seed(0)
     mha = torch.nn.MultiheadAttention(D, 4, batch_first=True)
@@ -109,6 +109,11 @@ def test_cached_attention_equals_nn_multihead_attention():
     mask = torch.tensor([[True] * 6, [True] * 4 + [False] * 2])
     ref = mha(x, ctx, ctx, key_padding_mask=~mask, need_weights=False)[0]
     assert torch.allclose(attend(mha, x, project_kv(mha, ctx), mask), ref, atol=1e-5)
+    assert torch.allclose(self_attend(mha, x), mha(x, x, x, need_weights=False)[0], atol=1e-5)
+    xs = torch.randn(3 * B, 3, D)  # three query rows per context row, folded
+    ref = mha(xs, ctx.repeat_interleave(3, 0), ctx.repeat_interleave(3, 0),
+              key_padding_mask=~mask.repeat_interleave(3, 0), need_weights=False)[0]
+    assert torch.allclose(attend_folded(mha, xs, project_kv(mha, ctx), mask, 3), ref, atol=1e-5)
 
 
 def test_prepared_conditioning_gives_the_same_velocity():
@@ -209,18 +214,29 @@ def test_batched_key_value_projection_equals_per_block():
         assert torch.allclose(k1, k2, atol=1e-6) and torch.allclose(v1, v2, atol=1e-6)
 
 
-def test_several_flow_samples_share_the_observation_and_are_each_a_flow_loss():
-    """k draws per observation: the loss is the mean of k single-draw losses on the repeated batch."""
+@pytest.mark.parametrize("mode,adaln", [("dcfm", True), ("dcfm", False), ("shared", False),
+                                        ("sequential", True), ("unidirectional", False)])
+def test_several_flow_samples_share_the_observation_and_are_each_a_flow_loss(mode, adaln):
+    """k draws per observation: the loss (and its gradients) are those of k single-draw losses on the
+    repeated batch, though the draws' queries are folded onto one copy of the conditioning."""
     a, _, c, m = inputs()
-    net = decoder()
-    many = FlowHead(net, FETCH, TP, samples=3)
-    loss, _ = many.loss(c, m, a, generator=torch.Generator().manual_seed(5))
-    one = FlowHead(net, FETCH, TP, samples=1)
-    rep = lambda x: x.repeat_interleave(3, dim=0)
-    ref, _ = one.loss(rep(c), rep(m), rep(a), generator=torch.Generator().manual_seed(5))
+    m[1, 3:] = False  # a padded conditioning: the fold must keep each sample's own mask
+    glob = torch.randn(B, D) if adaln else None
+    net = decoder(mode=mode, adaln=adaln)
+    rep = lambda x: None if x is None else x.repeat_interleave(3, dim=0)
+
+    def loss_and_grads(head, *args):
+        net.zero_grad()
+        loss, _ = head.loss(*args[:3], generator=torch.Generator().manual_seed(5), glob=args[3])
+        loss.backward()
+        return loss, {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+
+    loss, grads = loss_and_grads(FlowHead(net, FETCH, TP, samples=3), c, m, a, glob)
+    ref, ref_grads = loss_and_grads(FlowHead(net, FETCH, TP, samples=1), rep(c), rep(m), rep(a), rep(glob))
     assert torch.allclose(loss, ref, atol=1e-5)
-    loss.backward()
-    assert all(p.grad is not None for p in net.base.blocks[0].cross_attn.parameters())
+    assert grads.keys() == ref_grads.keys() and any("cross_attn" in n for n in grads)
+    for name, g in ref_grads.items():
+        torch.testing.assert_close(grads[name], g, rtol=1e-4, atol=1e-6, msg=name)
     with pytest.raises(ValueError, match="samples"):
         FlowHead(net, FETCH, TP, samples=0)
 

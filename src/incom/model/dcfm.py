@@ -46,8 +46,15 @@ def _heads(x: torch.Tensor, h: int) -> torch.Tensor:
 def project_kv(mha: nn.MultiheadAttention, x: torch.Tensor):
     """Keys and values of ``mha`` for context ``x``: computed once per chunk for the fixed conditioning."""
     D, h = mha.embed_dim, mha.num_heads
-    w, b = mha.in_proj_weight, mha.in_proj_bias
-    return _heads(F.linear(x, w[D:2 * D], b[D:2 * D]), h), _heads(F.linear(x, w[2 * D:], b[2 * D:]), h)
+    k, v = F.linear(x, mha.in_proj_weight[D:], mha.in_proj_bias[D:]).chunk(2, dim=-1)  # one product
+    return _heads(k, h), _heads(v, h)
+
+
+def self_attend(mha: nn.MultiheadAttention, x) -> torch.Tensor:
+    """``mha(x, x, x)`` with queries, keys and values from one product (the same state dict)."""
+    h = mha.num_heads
+    q, k, v = (_heads(p, h) for p in F.linear(x, mha.in_proj_weight, mha.in_proj_bias).chunk(3, dim=-1))
+    return mha.out_proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).flatten(2))
 
 
 def attend(mha: nn.MultiheadAttention, x, kv, key_mask=None) -> torch.Tensor:
@@ -57,6 +64,15 @@ def attend(mha: nn.MultiheadAttention, x, kv, key_mask=None) -> torch.Tensor:
     mask = None if key_mask is None else key_mask[:, None, None, :]
     out = F.scaled_dot_product_attention(q, kv[0], kv[1], attn_mask=mask)
     return mha.out_proj(out.transpose(1, 2).flatten(2))
+
+
+def attend_folded(mha: nn.MultiheadAttention, x, kv, key_mask, repeats: int) -> torch.Tensor:
+    """``attend`` for ``repeats`` consecutive rows of ``x`` that share one context: their queries are laid
+    side by side instead of the keys/values repeated (queries attend independently, so the same numbers)."""
+    if repeats == 1:
+        return attend(mha, x, kv, key_mask)
+    n, L, D = x.shape
+    return attend(mha, x.reshape(n // repeats, repeats * L, D), kv, key_mask).reshape(n, L, D)
 
 
 def project_kv_blocks(attns: list[nn.MultiheadAttention], x: torch.Tensor) -> list:
@@ -103,11 +119,13 @@ class BranchBlock(nn.Module):
     def modulation(self, cvec: torch.Tensor | None) -> Modulation:
         return Modulation(self.ada, cvec)
 
-    def attend(self, x, cond_kv, cond_mask, mod: Modulation | None = None):
+    def attend(self, x, cond_kv, cond_mask, mod: Modulation | None = None, repeats: int = 1):
+        """``repeats``: consecutive rows of ``x`` per row of the conditioning (``DCFMDecoder.prepare``)."""
         mod = mod or Modulation(None, None)
         h = mod.norm(0, self.n_self, x)
-        x = x + mod.gate(0, attend(self.self_attn, h, project_kv(self.self_attn, h)))
-        return x + mod.gate(1, attend(self.cross_attn, mod.norm(1, self.n_cross, x), cond_kv, cond_mask))
+        x = x + mod.gate(0, self_attend(self.self_attn, h))
+        h = mod.norm(1, self.n_cross, x)
+        return x + mod.gate(1, attend_folded(self.cross_attn, h, cond_kv, cond_mask, repeats))
 
     def exchange(self, x, other):
         kv = self.n_kv(other)
@@ -170,12 +188,10 @@ class DCFMDecoder(nn.Module):
 
     def prepare(self, cond: torch.Tensor, cond_mask: torch.Tensor, repeats: int = 1) -> dict:
         """Per-block keys/values of the conditioning, computed once per chunk (the sampler) or once per
-        encoded observation and shared by ``repeats`` consecutive flow samples of it (training)."""
-        rep = (lambda x: x.repeat_interleave(repeats, dim=0)) if repeats > 1 else (lambda x: x)
-        kv = {id(b): [tuple(map(rep, kv))
-                      for kv in project_kv_blocks([blk.cross_attn for blk in b.blocks], cond)]
-              for b in self.branches()}
-        return {"cond": rep(cond), "mask": rep(cond_mask), "kv": kv}
+        encoded observation and shared by ``repeats`` consecutive flow samples of it (training: never
+        repeated, the samples' queries are folded onto them, ``attend_folded``)."""
+        kv = {id(b): project_kv_blocks([blk.cross_attn for blk in b.blocks], cond) for b in self.branches()}
+        return {"cond": cond, "mask": cond_mask, "kv": kv, "repeats": repeats}
 
     def euler_plan(self, ctx: dict, steps: int, glob: torch.Tensor | None):
         """The K Euler steps' velocity calls as one batched plan (``dcfm_plan``), None where inapplicable."""
@@ -196,7 +212,7 @@ class DCFMDecoder(nn.Module):
             x = self.shared.start(a_t, temb)
             for blk, kv in zip(self.shared.blocks, ctx["kv"][id(self.shared)]):
                 mod = blk.modulation(cvec)
-                x = blk.ff(blk.attend(x, kv, ctx["mask"], mod), mod)
+                x = blk.ff(blk.attend(x, kv, ctx["mask"], mod, ctx["repeats"]), mod)
             return self.shared.finish(x)
         xb = self.base.start(a_t[..., list(self.layout.base)], temb)
         xa = self.arm.start(a_t[..., list(self.layout.arm)], temb)
@@ -210,10 +226,10 @@ class DCFMDecoder(nn.Module):
         return v
 
     def _parallel(self, xb, xa, ctx, cvec):
-        kv_b, kv_a, mask = ctx["kv"][id(self.base)], ctx["kv"][id(self.arm)], ctx["mask"]
+        kv_b, kv_a, mask, k = ctx["kv"][id(self.base)], ctx["kv"][id(self.arm)], ctx["mask"], ctx["repeats"]
         for bb, ab, kb, ka in zip(self.base.blocks, self.arm.blocks, kv_b, kv_a):
             mb, ma = bb.modulation(cvec), ab.modulation(cvec)
-            xb, xa = bb.attend(xb, kb, mask, mb), ab.attend(xa, ka, mask, ma)
+            xb, xa = bb.attend(xb, kb, mask, mb, k), ab.attend(xa, ka, mask, ma, k)
             from_base, from_arm = xb, xa  # the other branch's whole sequence, Trend Token first
             if self.stop_gradient:  # forward info only: no gradient from one branch's loss into the other
                 from_base, from_arm = from_base.detach(), from_arm.detach()
@@ -223,12 +239,13 @@ class DCFMDecoder(nn.Module):
         return xb, xa
 
     def _sequential(self, xb, xa, ctx, cvec):
+        k = ctx["repeats"]
         for blk, kv in zip(self.base.blocks, ctx["kv"][id(self.base)]):
             mod = blk.modulation(cvec)
-            xb = blk.ff(blk.attend(xb, kv, ctx["mask"], mod), mod)
+            xb = blk.ff(blk.attend(xb, kv, ctx["mask"], mod, k), mod)
         base_out = self.base.norm(self.base.actions(xb))  # the arm decoder reads the finished base decoding
-        memory = torch.cat([ctx["cond"], base_out], dim=1)
-        mask = torch.cat([ctx["mask"], ctx["mask"].new_ones(base_out.shape[:2])], dim=1)
+        memory = torch.cat([ctx["cond"].repeat_interleave(k, 0), base_out], dim=1)  # per sample: not shared
+        mask = torch.cat([ctx["mask"].repeat_interleave(k, 0), ctx["mask"].new_ones(base_out.shape[:2])], dim=1)
         for blk in self.arm.blocks:
             mod = blk.modulation(cvec)
             xa = blk.ff(blk.attend(xa, project_kv(blk.cross_attn, memory), mask, mod), mod)
