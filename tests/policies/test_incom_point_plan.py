@@ -88,3 +88,17 @@ def test_near_levels_need_the_gripper_position():
     del b["proprio"]
     with pytest.raises(ValueError, match="needs its proprio"):
         policy.voxel_tokens(b)
+
+
+def test_near_relative_tokens_carry_their_position_from_the_gripper():
+    policy = fitted(**{"points.near_levels": 1, "points.near_relative": True}).eval()
+    b = random_batch(2, S=37, N=300, img=56, seed=6, with_targets=False)
+    seen = []
+    policy.fusion.pos_encoder.register_forward_hook(lambda _m, args, _out: seen.append(args[0]))
+    with torch.no_grad():
+        policy.encode(b, policy._normalized(b), with_losses=False)
+    levels = policy.voxel_tokens(b)
+    tcp = b["proprio"][:, 30:33]
+    placed = seen[-3:]  # the last three calls place c's S, M, D tokens
+    assert torch.allclose(placed[0], levels[0].pos - tcp[:, None])
+    assert torch.allclose(placed[2], levels[2].pos)

@@ -49,6 +49,9 @@ class PointsConfig(TypedConfig):
     # The finest this many levels keep the max_tokens voxels nearest the gripper instead (Act3D's fine
     # tokens around the current position); anchor_dims: the proprio's gripper position in the base frame.
     near_levels: int = ranged(0, lo=0, hi=3)
+    # Those levels' tokens carry their position relative to the gripper into c (with token_positions), not
+    # the base-frame one: what a grasp needs is where the object is from the hand.
+    near_relative: bool = False
     anchor_dims: tuple[int, int, int] | None = ranged(None, lo=0)
     voxel_size: float = ranged(0.05, lo=0, lo_open=True)
     channels: tuple[int, int, int] = ranged((32, 64, 128), lo=1)
@@ -236,6 +239,7 @@ class InComPolicy(Policy):
         patches = [TokenSet(proj(f), patch_pos, patch_mask) for proj, f in zip(self.patch_proj, patch_levels)]
         voxels = self.voxel_tokens(batch)
         fused, align, attn = self.fusion(voxels, patches, with_losses)
+        origins = self._origins(batch)
 
         h, logits = self.idppm(norm["action_history"], norm["history_mask"], v_global)
         w = self._level_weights(logits)
@@ -244,7 +248,8 @@ class InComPolicy(Policy):
             if w[:, k].abs().sum() == 0:  # single_scale drops levels entirely rather than feeding zeros
                 continue
             # Scaled by 3·w_k so that uniform weights leave the features unchanged.
-            tokens.append((self._placed(level) + self.level_embed[k]) * (3 * w[:, k, None, None]))
+            placed = self._placed(level, origins[k])
+            tokens.append((placed + self.level_embed[k]) * (3 * w[:, k, None, None]))
             masks.append(level.mask)
         dims = self.config.proprio_dims
         proprio = self.proprio_in(norm["proprio"] if dims is None else norm["proprio"][:, list(dims)])
@@ -270,11 +275,21 @@ class InComPolicy(Policy):
         return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask, plan=plan,
                            anchor=anchor)
 
-    def _placed(self, level: TokenSet) -> torch.Tensor:
-        """A fused level's features, plus its voxels' position encodings with ``token_positions``."""
+    def _origins(self, batch: Batch) -> list[torch.Tensor | None]:
+        """Per level, the (B, 3) point c's token positions are measured from: None = the base frame."""
+        p = self.config.points
+        if not (p.near_levels and p.near_relative):
+            return [None] * 3
+        anchor = self.points.planner.anchor(batch.get("proprio"))
+        return [anchor if k < p.near_levels else None for k in range(3)]
+
+    def _placed(self, level: TokenSet, origin: torch.Tensor | None = None) -> torch.Tensor:
+        """A fused level's features, plus its voxels' position encodings with ``token_positions`` (from
+        ``origin``, (B, 3), when given)."""
         if not (self.config.token_positions and self.config.fusion == "darm"):
             return level.feats
-        return level.feats + self.fusion.pos_encoder(level.pos) * level.mask[..., None]
+        pos = level.pos if origin is None else level.pos - origin[:, None]
+        return level.feats + self.fusion.pos_encoder(pos) * level.mask[..., None]
 
     def _global_vector(self, proprio: torch.Tensor, h: torch.Tensor) -> torch.Tensor | None:
         """What DCFM reads besides c: adaLN's proprio (+ h_t unless ``intent_token=False``), global_cond's
