@@ -5,15 +5,18 @@
 - ``attention``: head-averaged patch-to-patch attention of the shallow / mid / deep layers for five query
   patches, a 3×5 grid of heat maps over the image with white hollow circles at the query centres (App.
   "Visualization Analysis of Feature Receptive Field and Multi-scale Spatial Attention").
-- ``success``: grouped bar chart of mean ± std success rate per (method, task).
+- ``success``: grouped bar chart of the success rate per (method, task) with its error bar.
 - ``learning-curve``: against training samples seen, success at each evaluated checkpoint (``incom eval``
   JSONs in the runs: successes/episodes over a label's runs, binomial bar) and, beside it, the held-out action
   MSE of every checkpoint (mean over runs, min-max band, each run a thin line); ``incom.curve`` gathers them.
 
-``success`` reads ``incom eval`` result JSONs (``task``, ``policy``, ``mean``, ``std``, optional ``run``) and
-tables JSONs (e.g. ``benchmarks/results/tables.json``) of this schema, rates as fractions in [0, 1]::
+``success`` reads ``incom eval`` result JSONs (``task``, ``policy``, ``mean``, ``std``, optional ``run``: bar
+± std over seeds), tables JSONs of this schema, rates as fractions in [0, 1]::
 
     {"rows": [{"method": "InCoM", "task": "pick", "mean": 0.42, "std": 0.03}, ...]}
+
+and ``benchmarks/tables.py`` cell JSONs (files, or folders searched for them): a (row, task)'s cells pooled
+over their training seeds, successes/episodes with a ±1 binomial s.d. bar (``--table`` keeps one table's).
 """
 
 from __future__ import annotations
@@ -236,30 +239,87 @@ def load_vision(run: str | None, preset: str | None, seed: int = 0):
 
 # --- success ------------------------------------------------------------------------------------------------
 
-def success_rows(paths) -> list[dict]:
-    """``[{method, task, mean, std}]`` from eval result JSONs and tables JSONs (see the module docstring)."""
-    rows, origin = [], []
-    for path in paths:
-        data = _read_json(path)
-        if isinstance(data, dict) and "rows" in data:
-            found = data["rows"]
-        elif isinstance(data, dict) and {"task", "policy", "mean", "std"} <= data.keys():
-            found = [{"method": data["policy"], "task": data["task"], "mean": data["mean"],
-                      "std": data["std"], "run": data.get("run")}]
-        else:
-            raise ValueError(f"{path}: neither an eval result (task, policy, mean, std) "
-                             "nor a tables JSON (rows)")
-        for k, row in enumerate(found):
-            missing = [f for f in ("method", "task", "mean", "std")
-                       if not isinstance(row, dict) or f not in row]
-            if missing:
-                raise ValueError(f"{path}: row {k} lacks field(s) {missing}")
-            for f in ("mean", "std"):
-                if not 0.0 <= float(row[f]) <= 1.0:
-                    raise ValueError(f"{path}: row {k} field {f!r} = {row[f]} is not a fraction in [0, 1]")
-            rows.append(dict(row, mean=float(row["mean"]), std=float(row["std"])))
-            origin.append(Path(path).stem)
-    return _disambiguate(rows, origin)
+# The bar's meaning, by whether the rows are pooled cells: (False,) none, (True,) all, (False, True) some.
+SUCCESS_TITLES = {(False,): "success rate, mean ± std over seeds",
+                  (True,): "success once: successes/episodes pooled over training seeds, bar ±1 binomial sd",
+                  (False, True): "success rate, bar ± std over seeds (eval results), ±1 binomial sd (cells)"}
+CELL_KEYS = {"config_key", "row", "task", "train_seed", "success_once"}  # what marks a tables.py cell
+
+
+def success_rows(paths, table: str | None = None) -> list[dict]:
+    """``[{method, task, mean, std}]`` from eval result, tables and cell JSONs (see the module docstring); a
+    pooled (row, task) of cells also has ``successes``, ``episodes``, ``seeds``; ``table``: its cells only."""
+    rows, origin, cells = [], [], []
+    for path, data in _success_inputs(paths):
+        if _is_cell(data):
+            cells.append((path, data))
+            continue
+        found = _result_rows(path, data)
+        rows += found
+        origin += [Path(path).stem] * len(found)
+    pooled = _pool_cells([(p, c) for p, c in cells if table is None or c.get("table") == table])
+    return _disambiguate(rows + pooled, origin + ["cells"] * len(pooled))
+
+
+def _success_inputs(paths):
+    """(path, JSON) of each file; a folder gives the cell JSONs under it (other JSONs there are skipped)."""
+    for path in map(Path, paths):
+        if not path.is_dir():
+            yield path, _read_json(path)
+            continue
+        for f in sorted(path.rglob("*.json")):
+            data = _read_json(f)
+            if _is_cell(data):
+                yield f, data
+
+
+
+def _is_cell(data) -> bool:
+    """A ``benchmarks/tables.py`` cell: one (row, task, training seed) trained and evaluated."""
+    return isinstance(data, dict) and CELL_KEYS <= data.keys()
+
+
+def _result_rows(path, data) -> list[dict]:
+    """The checked rows of an eval result or a tables JSON."""
+    if isinstance(data, dict) and "rows" in data:
+        found = data["rows"]
+    elif isinstance(data, dict) and {"task", "policy", "mean", "std"} <= data.keys():
+        found = [{"method": data["policy"], "task": data["task"], "mean": data["mean"],
+                  "std": data["std"], "run": data.get("run")}]
+    else:
+        raise ValueError(f"{path}: neither an eval result (task, policy, mean, std), a tables JSON (rows) "
+                         "nor a tables.py cell (config_key, row, task, train_seed, success_once)")
+    for k, row in enumerate(found):
+        missing = [f for f in ("method", "task", "mean", "std") if not isinstance(row, dict) or f not in row]
+        if missing:
+            raise ValueError(f"{path}: row {k} lacks field(s) {missing}")
+        for f in ("mean", "std"):
+            if not 0.0 <= float(row[f]) <= 1.0:
+                raise ValueError(f"{path}: row {k} field {f!r} = {row[f]} is not a fraction in [0, 1]")
+    return [dict(row, mean=float(row["mean"]), std=float(row["std"])) for row in found]
+
+
+def _pool_cells(cells: list[tuple[Path, dict]]) -> list[dict]:
+    """One row per (row, task), in the order first met: its cells pooled over their training seeds."""
+    groups: dict[tuple[str, str], list[tuple[Path, dict]]] = {}
+    for path, cell in cells:
+        groups.setdefault((cell["row"], cell["task"]), []).append((path, cell))
+    return [_pooled_row(method, task, group) for (method, task), group in groups.items()]
+
+
+def _pooled_row(method: str, task: str, group: list[tuple[Path, dict]]) -> dict:
+    """successes/episodes over the cells; ``std`` the binomial s.d. of that rate, √(p(1−p)/n)."""
+    names = ", ".join(str(p) for p, _ in group)
+    if len({c["config_key"] for _, c in group}) > 1:  # pooling other budgets would average other experiments
+        raise ValueError(f"success: {method} on {task}: cells {names} were made with different configs "
+                         "(config_key); give one config's cells")
+    seeds = [c["train_seed"] for _, c in group]
+    if len(set(seeds)) < len(seeds):
+        raise ValueError(f"success: {method} on {task}: a training seed appears twice among {names}")
+    k = sum(c["success_once"]["successes"] for _, c in group)
+    n = sum(c["success_once"]["episodes"] for _, c in group)
+    return {"method": method, "task": task, "mean": k / n, "std": float(np.sqrt(k / n * (1 - k / n) / n)),
+            "successes": k, "episodes": n, "seeds": len(group)}
 
 
 def _disambiguate(rows: list[dict], origin: list[str]) -> list[dict]:
@@ -275,25 +335,27 @@ def _disambiguate(rows: list[dict], origin: list[str]) -> list[dict]:
     return rows
 
 
-def plot_success(paths, out, note: str = "") -> Path:
-    rows = success_rows(paths)
+def plot_success(paths, out, note: str = "", table: str | None = None) -> Path:
+    rows = success_rows(paths, table)
     if not rows:
         raise ValueError("success: no result rows in " + ", ".join(map(str, paths)))
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     methods = list(dict.fromkeys(r["method"] for r in rows))
-    table = {(r["method"], r["task"]): r for r in rows}
+    by_pair = {(r["method"], r["task"]): r for r in rows}
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(max(5.0, 1.2 * len(tasks) * max(1, len(methods)) ** 0.5 + 2), 3.8))
     width = 0.8 / len(methods)
     x = np.arange(len(tasks))
     for k, method in enumerate(methods):
-        idx = [i for i, t in enumerate(tasks) if (method, t) in table]
-        mean = [100 * table[(method, tasks[i])]["mean"] for i in idx]
-        std = [100 * table[(method, tasks[i])]["std"] for i in idx]
-        ax.bar(x[idx] + (k - (len(methods) - 1) / 2) * width, mean, width, yerr=std, capsize=3, label=method)
+        sel = [by_pair[(method, t)] for t in tasks if (method, t) in by_pair]
+        idx = [tasks.index(r["task"]) for r in sel]
+        bars = ax.bar(x[idx] + (k - (len(methods) - 1) / 2) * width, [100 * r["mean"] for r in sel], width,
+                      yerr=[100 * r["std"] for r in sel], capsize=3, label=method)
+        ax.bar_label(bars, [f"{r['successes']}/{r['episodes']}" if "successes" in r else "" for r in sel],
+                     fontsize=6, padding=2)
     ax.set_xticks(x, tasks)
     ax.set(ylabel="success rate (%)", ylim=(0, 105))
-    ax.set_title(f"success rate, mean ± std over seeds{note}")
+    ax.set_title(SUCCESS_TITLES[tuple(sorted({"successes" in r for r in rows}))] + note, fontsize=9)
     ax.legend(fontsize=8)
     return _save(fig, out)
 
@@ -394,8 +456,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     a.add_argument("--image", required=True, help="a PNG, or an h5 demo (its first head-camera frame)")
     a.add_argument("--seed", type=int, default=0, help="weight init seed for --preset")
     a.add_argument("--out", default="attention.png")
-    c = sub.add_parser("success", help="bar chart of mean ± std success per (method, task)")
-    c.add_argument("--results", nargs="+", required=True, help="eval result JSONs and/or tables JSONs")
+    c = sub.add_parser("success", help="bar chart of success per (method, task): mean ± std over seeds, or "
+                       "tables.py cells pooled over training seeds with a binomial bar")
+    c.add_argument("--results", nargs="+", required=True,
+                   help="eval result JSONs, tables JSONs, tables.py cell JSONs and/or folders of cells")
+    c.add_argument("--table", default=None, help="of the cells, only this table's rows (1, 3 or 4)")
     c.add_argument("--out", default="success.png")
     lc = sub.add_parser("learning-curve", help="success of the evaluated checkpoints (incom eval JSONs) and "
                         "held-out MSE of each checkpoint against training samples; train with a large --keep")
@@ -420,7 +485,7 @@ def main(args: argparse.Namespace) -> int:
         note = args.title_note or (" — untrained, random weights" if args.preset else "")
         plot_attention(load_vision(args.run, args.preset, args.seed), load_image(args.image), args.out, note)
     elif args.plot == "success":
-        plot_success(args.results, args.out, args.title_note)
+        plot_success(args.results, args.out, args.title_note, args.table)
     else:
         from incom.curve import learning_curves
         result = learning_curves(curves_arg(args.curve), args.heldout, samples=args.samples, evals=args.evals,

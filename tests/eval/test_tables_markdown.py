@@ -1,7 +1,10 @@
-"""benchmarks/tables.py renders what ran, marks what did not, and averages only complete rows."""
+"""benchmarks/tables.py renders what ran (successes pooled over training seeds, with the binomial ±), marks
+what did not, and averages only complete rows."""
 
 import importlib.util
 from pathlib import Path
+
+import pytest
 
 spec = importlib.util.spec_from_file_location("tables",
                                               Path(__file__).parents[2] / "benchmarks" / "tables.py")
@@ -9,24 +12,48 @@ tables = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tables)
 
 
-def _row(table, method, task, mean, mse):
-    return {"table": table, "method": method, "task": task, "mean": mean, "std": 0.0, "heldout_mse": mse}
+def _cell(successes, at_end=None, failures=None, resumed=False):
+    """The fields of a cell JSON that tables.md reads (20 episodes, 10 training minutes)."""
+    return {"success_once": {"successes": successes, "episodes": 20},
+            "success_at_end": None if at_end is None else {"successes": at_end, "episodes": 20},
+            "train": {"seconds": 600.0, "resumed": resumed}, "failures": failures or {}}
 
 
-def test_markdown_cells_means_and_missing_runs():
-    rows = [_row("1", "InCoM", "pick", 0.5, 0.1), _row("1", "InCoM", "close", 0.25, 0.3),
-            _row("1", "DP", "pick", 0.0, 0.2), _row("3", "w/o DARM (Q-Former)", "close", 0.75, None)]
-    md = tables.markdown(rows, {"1": ["pick", "close"], "3": ["close"], "4": ["close"]}, "<!-- header -->")
+def _line(lines, start):
+    return next(line for line in lines if line.startswith(start))
+
+
+def test_binomial_sd_in_successes():
+    assert tables.binomial_sd(10, 20) == pytest.approx(2.236, abs=1e-3)  # the legend's example
+    assert tables.binomial_sd(0, 20) == 0.0
+
+
+def test_markdown_pools_seeds_marks_missing_and_averages_complete_rows():
+    found = {("InCoM", "pick", 1): _cell(10, 8, {"no_grasp": 6, "dropped": 4}),
+             ("InCoM", "pick", 2): _cell(10, 9, {"no_grasp": 5}),
+             ("InCoM", "close", 1): _cell(5), ("InCoM", "close", 2): _cell(5, resumed=True),
+             ("DP", "pick", 1): _cell(0),
+             ("w/o DARM (Q-Former)", "close", 1): _cell(15), ("w/o DARM (Q-Former)", "close", 2): _cell(15)}
+    md = tables.markdown(found, {"1": ["pick", "close"], "3": ["close"]}, [1, 2], "<!-- header -->")
     lines = md.splitlines()
-    incom = next(line for line in lines if line.startswith("| InCoM |"))
-    assert incom == "| InCoM | 50 ± 0 · 0.100 | 25 ± 0 · 0.300 | 37.5 | 0.200 |"
-    dp = next(line for line in lines if line.startswith("| DP |"))
-    assert "not run" in dp and dp.endswith("| - | - |")  # incomplete rows get no mean
-    darm = next(line for line in lines if line.startswith("| w/o DARM"))
-    assert darm == "| w/o DARM (Q-Former) | 75 ± 0 | 75.0 | - |"
-    ref = next(line for line in lines if line.startswith("| InCoM (full"))  # Table 3: the full model first
-    assert ref == "| InCoM (full, from Table 1) | 25 ± 0 · 0.300 | 25.0 | 0.300 |"
+    assert lines[0] == "<!-- header -->" and "binomial standard deviation in successes" in md
+    incom = _line(lines, "| InCoM |")  # 20/40: ±√(40·0.5·0.5) = 3.2 successes
+    assert incom == "| InCoM | 20/40 ±3.2 (50.0 %) · end 17/40 | 10/40 ±2.7 (25.0 %) | 37.5 |"
+    assert _line(lines, "| DP |") == "| DP | 0/20 ±0.0 (0.0 %) · 1 of 2 seeds | not run | - |"
+    floor = _line(lines, "| MLP (floor) |")
+    assert floor == "| MLP (floor) | not run | not run | - |"
+    assert lines.index(floor) < lines.index(_line(lines, "| ACT |")) < lines.index(incom)  # the floor first
+    assert _line(lines, "| InCoM | pick |") == "| InCoM | pick | 2 of 2 | 10.0 | `no_grasp` 11, `dropped` 4 |"
+    assert _line(lines, "| InCoM | close |") == "| InCoM | close | 2 of 2 | 10.0 * | none |"  # * resumed
+    assert _line(lines, "| DP | pick |") == "| DP | pick | 1 of 2 | 10.0 | none |"
+    ref = _line(lines, "| InCoM (full")  # Table 3: the full model's Table 1 cells first
+    assert ref == "| InCoM (full, from Table 1) | 10/40 ±2.7 (25.0 %) | 25.0 |"
+    darm = _line(lines, "| w/o DARM")
+    assert darm == "| w/o DARM (Q-Former) | 30/40 ±2.7 (75.0 %) | 75.0 |"
     assert lines.index(ref) < lines.index(darm)
-    assert "Table 4" not in md  # no rows, no table
-    end = tables.markdown([{**rows[0], "mean_at_end": 0.25}], {"1": ["pick"]}, "")
-    assert "| InCoM | 50 ± 0 (end 25) · 0.100 | 50.0 | 0.100 |" in end  # both MS-HAB metrics when measured
+    assert "Table 4" not in md  # not asked for
+
+
+def test_markdown_without_cells_says_so():
+    md = tables.markdown({}, {"1": ["pick"]}, [1, 2], "<!-- header -->")
+    assert "No cell has been run yet" in md and "| method |" not in md

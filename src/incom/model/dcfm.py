@@ -244,8 +244,10 @@ class DCFMDecoder(nn.Module):
             mod = blk.modulation(cvec)
             xb = blk.ff(blk.attend(xb, kv, ctx["mask"], mod, k), mod)
         base_out = self.base.norm(self.base.actions(xb))  # the arm decoder reads the finished base decoding
-        memory = torch.cat([ctx["cond"].repeat_interleave(k, 0), base_out], dim=1)  # per sample: not shared
-        mask = torch.cat([ctx["mask"].repeat_interleave(k, 0), ctx["mask"].new_ones(base_out.shape[:2])], dim=1)
+        # The memory holds each flow sample's own base decoding, so the conditioning is repeated here.
+        memory = torch.cat([ctx["cond"].repeat_interleave(k, 0), base_out], dim=1)
+        cond_mask = ctx["mask"].repeat_interleave(k, 0)
+        mask = torch.cat([cond_mask, cond_mask.new_ones(base_out.shape[:2])], dim=1)
         for blk in self.arm.blocks:
             mod = blk.modulation(cvec)
             xa = blk.ff(blk.attend(xa, project_kv(blk.cross_attn, memory), mask, mod), mod)
