@@ -3,11 +3,14 @@
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/probe_position.py --data runs/demos/pick [--stride 3]
 
 One random-init tiny InCoM (fixed seed) encodes demo frames twice, with ``token_positions`` off and on (same
-weights). Ridge regression from c's voxel tokens to the object's base-frame xy (obs/extra/obj_pose_wrt_base:
-privileged, never in the policy's input) is scored by out-of-fold R² over episode-grouped folds (frames of one
-episode never straddle train and test); the ridge strength is chosen by inner grouped CV on the training
-folds. Features: ``mean`` = each level's voxel tokens mean-pooled (3 x D), ``concat`` = every voxel token slot
-(3 x max_tokens x D, Morton order, zero-padded). ``proprio`` (what the ``mlp`` floor sees) is the reference.
+weights); with ``--run``, a trained InCoM (its last checkpoint, its own config) encodes them once instead
+(``trained``): probe it on demos it was not trained on (held-out seeds) to ask whether training taught c where
+the object is. Ridge regression from c's voxel tokens to the object's base-frame xy
+(obs/extra/obj_pose_wrt_base: privileged, never in the policy's input) is scored by out-of-fold R² over
+episode-grouped folds (frames of one episode never straddle train and test); the ridge strength is chosen by
+inner grouped CV on the training folds. Features: ``mean`` = each level's voxel tokens mean-pooled (3 x D),
+``concat`` = every voxel token slot (3 x max_tokens x D, Morton order, zero-padded). ``proprio`` (what the
+``mlp`` floor sees) is the reference.
 """
 
 from __future__ import annotations
@@ -44,7 +47,7 @@ def voxel_features(policy, obs: dict, obj: torch.Tensor) -> tuple[np.ndarray, np
     """(mean-pooled per level, concatenated slots) of c's voxel tokens for one batch, and per level whether
     a token of c lies within one voxel (that level's size) of the object's centre ``obj`` (B, 3)."""
     levels, placed = [], policy._placed
-    policy._placed = lambda level: levels.append(level) or placed(level)
+    policy._placed = lambda level, origin=None: levels.append(level) or placed(level, origin)
     try:
         enc = policy.encode(obs, policy._normalized(obs), with_losses=False)
     finally:
@@ -65,37 +68,60 @@ def voxel_features(policy, obs: dict, obj: torch.Tensor) -> tuple[np.ndarray, np
     return torch.cat(means, 1).numpy(), concat, torch.stack(near, 1).numpy()
 
 
-def object_xy(dataset) -> tuple[dict, dict]:
-    """(episode, step) -> object xyz in the base frame, and -> whether it is grasped, from the demo files."""
-    xy, grasped = {}, {}
+def on_table(base_xyz: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+    """Base-frame points -> world xy (the table is fixed there); Fetch's qpos starts with base x, y, yaw."""
+    c, s = np.cos(qpos[:, 2]), np.sin(qpos[:, 2])
+    x, y = base_xyz[:, 0], base_xyz[:, 1]
+    return np.stack([c * x - s * y + qpos[:, 0], s * x + c * y + qpos[:, 1]], 1)
+
+
+def object_xy(dataset) -> tuple[dict, dict, dict]:
+    """(episode, step) -> object xyz in the base frame, its xy on the table (world frame: what the proprio's
+    base pose cannot tell), and whether it is grasped, from the demo files."""
+    xyz, world, grasped = {}, {}, {}
     for e, ep in enumerate(dataset.episodes):
         with h5py.File(dataset.files[ep.file], "r") as f:
             extra = f[ep.key]["obs/extra"]
-            xy[e], grasped[e] = extra["obj_pose_wrt_base"][:, :3], extra["is_grasped"][:, 0] > 0.5
-    return xy, grasped
+            xyz[e], grasped[e] = extra["obj_pose_wrt_base"][:, :3], extra["is_grasped"][:, 0] > 0.5
+            world[e] = on_table(xyz[e], f[ep.key]["obs/agent/qpos"][:len(xyz[e]), :3])
+    return xyz, world, grasped
+
+
+def trained_policy(run: str):
+    """A trained run's last checkpoint, for evaluation (its own config, points path included)."""
+    from incom.checkpoint import latest_policy_dir
+    from incom.policies.base import Policy
+    return Policy.load(latest_policy_dir(run)).eval()
 
 
 def collect(args):
-    dataset = make_dataset([args.data], policy_class("incom").preset_config("tiny"))
-    on, off = build_policies(args.seed, dataset.proprio_dim, args.max_tokens)
-    xy, grasped = object_xy(dataset)
+    trained = trained_policy(args.run) if args.run else None
+    config = trained.config if trained else policy_class("incom").preset_config("tiny")
+    dataset = make_dataset([args.data], config)
+    if trained:
+        policies = {"trained": trained}
+    else:
+        on, off = build_policies(args.seed, dataset.proprio_dim, args.max_tokens)
+        policies = {"off": off, "on": on}
+    xy, world, grasped = object_xy(dataset)
+    target = xy if args.target == "base" else world
     index = [i for i in range(len(dataset)) if dataset.index.locate(i)[1] % args.stride == 0]
     loader = DataLoader(Subset(dataset, index), batch_size=args.batch_size, num_workers=0)
-    feats = {k: [] for k in ("off_mean", "off_concat", "on_mean", "on_concat", "proprio")}
+    feats = {f"{n}_{kind}": [] for n in policies for kind in ("mean", "concat")} | {"proprio": []}
     rows, near = [], []
     with torch.no_grad():
         for batch in loader:
             obs = {k: v for k, v in batch.items() if k in OBS_KEYS}
             pairs = list(zip(batch["episode_index"].tolist(), batch["step"].tolist()))
             obj = torch.as_tensor(np.stack([xy[e][t] for e, t in pairs]), dtype=torch.float32)
-            for name, policy in (("off", off), ("on", on)):
+            for name, policy in policies.items():
                 mean, concat, close = voxel_features(policy, obs, obj)
                 feats[f"{name}_mean"].append(mean)
                 feats[f"{name}_concat"].append(concat)
             feats["proprio"].append(batch["proprio"].numpy())
             rows, near = rows + pairs, near + [close]
     X = {k: np.concatenate(v).astype(np.float64) for k, v in feats.items()}
-    y = np.stack([xy[e][t][:2] for e, t in rows]).astype(np.float64)
+    y = np.stack([target[e][t][:2] for e, t in rows]).astype(np.float64)
     held = np.array([grasped[e][t] for e, t in rows])
     return X, y, np.array([e for e, _ in rows]), held, np.concatenate(near)
 
@@ -157,6 +183,9 @@ def main() -> None:
     p.add_argument("--cache", help="save the encoded features here (.npz), or reuse them if it exists")
     p.add_argument("--max-tokens", type=lambda v: None if v == "none" else int(v), default=32,
                    help="voxel tokens kept a level (the tiny preset's 32; 'none' = all)")
+    p.add_argument("--target", choices=("base", "world"), default="base",
+                   help="the object's xy in the base frame, or on the table (world frame)")
+    p.add_argument("--run", help="probe this trained InCoM run's last checkpoint instead (its own config)")
     a = p.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
@@ -165,12 +194,17 @@ def main() -> None:
                             text=True).stdout
     print(f"commit {commit.strip()}, {len(np.unique(groups))} episodes, {len(y)} frames (stride {a.stride}), "
           f"{(~grasped).sum()} before the grasp; encode {time.perf_counter() - t0:.0f} s; "
-          f"load avg {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; max_tokens {a.max_tokens}")
+          f"load avg {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
+          + (f"trained run {a.run}" if a.run else f"max_tokens {a.max_tokens}"))
     print("frames with a token of c within one voxel of the object, levels S/M/D: "
           + " / ".join(f"{f:.0%}" for f in near.mean(0)))
     print("| features | dims | R² x | R² y | R² xy | R² xy, frames before the grasp |")
     print("|---|---|---|---|---|---|")
-    for name, feats in ((n, f) for n, f in X.items() if f.shape[1]):
+    # With the proprio beside c: what c adds to what the mlp floor already knows (the base pose tells a lot).
+    rows = {n: f for n, f in X.items() if f.shape[1]}
+    rows |= {f"{n} + proprio": np.concatenate([f, X["proprio"]], 1)
+             for n, f in rows.items() if n != "proprio"}
+    for name, feats in rows.items():
         pred = out_of_fold(feats, y, groups, a.folds)
         rx, ry = r2(y, pred)
         pre = r2(y[~grasped], pred[~grasped]).mean()
