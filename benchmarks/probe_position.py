@@ -185,11 +185,15 @@ def main() -> None:
                    help="voxel tokens kept a level (the tiny preset's 32; 'none' = all)")
     p.add_argument("--target", choices=("base", "world"), default="base",
                    help="the object's xy in the base frame, or on the table (world frame)")
+    p.add_argument("--before-grasp", action="store_true", help="fit and score on the frames before the grasp")
     p.add_argument("--run", help="probe this trained InCoM run's last checkpoint instead (its own config)")
     a = p.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     X, y, groups, grasped, near = features(a)
+    if a.before_grasp:  # fit and score on the object at rest only (its carried positions span far more)
+        X, y, groups, grasped, near = ({k: v[~grasped] for k, v in X.items()}, y[~grasped], groups[~grasped],
+                                       grasped[~grasped], near[~grasped])
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], check=False, capture_output=True,
                             text=True).stdout
     print(f"commit {commit.strip()}, {len(np.unique(groups))} episodes, {len(y)} frames (stride {a.stride}), "
