@@ -31,6 +31,7 @@ config_args() {  # a name for each measured variant of today's tiny preset (benc
     pts) echo "--set points.min_z=0.05 --set points.sampler=voxel" ;;  # ground removed, one point per 2 cm voxel
     fps_shift) echo "--set points.min_z=0.05 --set points.sampler=fps --set image_shift=4" ;;  # + DrQ shift
     near) echo "--set points.min_z=0.05 --set points.sampler=fps --set image_shift=4 --set points.near_levels=2" ;;
+    near_rel) echo "$(config_args near) --set points.near_relative=true" ;;  # near tokens placed from the gripper
     mlp) echo "--policy mlp" ;;
     act) echo "--policy act" ;;
     dp) echo "--policy dp" ;;
