@@ -81,6 +81,8 @@ def test_near_levels_keep_the_tokens_nearest_the_gripper_and_follow_it():
 def test_near_levels_need_the_gripper_position():
     with pytest.raises(ValueError, match="anchor_dims"):
         make_policy("incom", "tiny", **{"points.near_levels": 1, "points.anchor_dims": None})
+    with pytest.raises(ValueError, match="near_relative .* needs near_levels"):
+        make_policy("incom", "tiny", **{"points.near_relative": True})
     with pytest.raises(ValueError, match="outside the proprio"):
         make_policy("incom", "tiny", **{"points.near_levels": 1, "proprio_dim": 20})
     policy = fitted(**{"points.near_levels": 1})

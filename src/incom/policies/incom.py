@@ -63,10 +63,13 @@ class PointsConfig(TypedConfig):
     def __post_init__(self):
         super().__post_init__()
         self.sampling()  # checks sampler and crop now, not at the first frame
-        PointPlanner(self.voxel_size, self.max_tokens, self.token_select, self.near_levels, self.anchor_dims)
         if self.token_select not in TOKEN_SELECTS:
             raise ValueError(f"PointsConfig.token_select must be one of {TOKEN_SELECTS}, "
                              f"got {self.token_select!r}")
+        if self.near_relative and not self.near_levels:
+            raise ValueError("PointsConfig.near_relative places the near levels' tokens from the gripper: "
+                             "it needs near_levels > 0")
+        PointPlanner(self.voxel_size, self.max_tokens, self.token_select, self.near_levels, self.anchor_dims)
 
     def sampling(self) -> PointSampling:
         return PointSampling(self.max_depth, self.min_z, self.crop, self.sampler, self.grid)
