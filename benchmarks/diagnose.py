@@ -9,7 +9,8 @@
   onset    teacher-forced around each held-out demo's arm onset: predicted vs expert |arm|, with the true
            action history and with its arm joints zeroed (as if the arm had not started); issue 20's proxy
   onset-eval  from eval JSONs: per episode the closed-loop arm onset step (and its place in the executed
-           chunk) and success, against the demos' onset steps
+           chunk) and success, against the demos' onset steps; with --expert also the scripted expert's onset
+           and success step on the same env seed (state-only env, seconds per episode)
 
 |arm| is the mean over the 7 arm joints (Fetch arm_0..arm_6, not the gripper, head or torso) of |action| in
 the env's action units (what the h5 demos hold and env.step takes, before the policy's normaliser); the onset
@@ -25,6 +26,7 @@ Commands used (1 thread each; ood and drift in session 5):
   python benchmarks/diagnose.py onset --policy RUN/checkpoints/step_0001200/policy \
       --data runs/demos/close_heldout
   python benchmarks/diagnose.py onset-eval --evals RUN/eval/close_seed1.json --demos runs/demos/close_heldout
+  python benchmarks/diagnose.py onset-eval --evals RUN/eval/close_seed1.json --demos runs/demos/close --expert
 """
 
 from __future__ import annotations
@@ -243,14 +245,45 @@ def _print_onset_table(args, rows: dict, starts: list[int]) -> None:
           f"{'never' if half is None else f'{half:+d}'}")
 
 
-def _episode_onset(e: dict, dims, threshold: float) -> int | None:
-    """One eval episode's closed-loop arm onset, printed with its place in the executed chunk and success."""
+def _episode_onset(e: dict, dims, threshold: float, expert: dict | None = None) -> int | None:
+    """One eval episode's closed-loop arm onset, printed with its place in the executed chunk and success
+    (and, given ``expert``, the scripted expert's onset and success step on the same env seed)."""
     o = onset_step(np.array(e["actions"]), dims, threshold)
     where = ("" if o is None or not e["replan_steps"]  # temporal ensembling re-plans every step: no chunks
              else f" (action {chunk_position(o, e['replan_steps'])} of its chunk)")
-    print(f"  env seed {e['env_seed']}: arm onset {'never' if o is None else o}{where}, "
-          f"success {e['success']}")
+    done = "" if e.get("success_step") is None else f" at step {e['success_step']}"
+    line = (f"  env seed {e['env_seed']}: arm onset {'never' if o is None else o}{where}, "
+            f"success {e['success']}")
+    if expert is not None:
+        line += f"{done}; expert onset {expert['onset']}, success at step {expert['success_step']}"
+    print(line)
     return o
+
+
+def expert_onsets(task: str, env_seeds, dims, threshold: float) -> dict[int, dict]:
+    """{env seed: {"onset", "success_step"}} of the scripted expert on a state-only env (no rendering)."""
+    from tqdm import tqdm
+
+    from incom.envs import make_raw
+    from incom.envs.experts import Expert
+    env, out = make_raw(task, render=False), {}
+    try:
+        for seed in tqdm(env_seeds, desc="expert", dynamic_ncols=True):
+            out[seed] = _expert_episode(env, Expert, seed, dims, threshold)
+    finally:
+        env.close()
+    return out
+
+
+def _expert_episode(env, expert_cls, seed: int, dims, threshold: float, max_steps: int = 200) -> dict:
+    env.reset(seed=seed)
+    expert, actions, first = expert_cls(env.unwrapped), [], None
+    for t in range(max_steps):
+        actions.append(expert.act())
+        if bool(env.step(actions[-1])[-1]["success"]):
+            first = t + 1
+            break
+    return {"onset": onset_step(np.array(actions), dims, threshold), "success_step": first}
 
 
 def onset_eval(args) -> None:
@@ -266,12 +299,30 @@ def onset_eval(args) -> None:
     print(f"{args.demos}: {len(demos)} demos, arm onset (|arm| > {args.threshold}) at steps {lo}-{hi}, "
           f"median {np.median(demos):.0f}")
     for path in args.evals:
-        eps = json.loads(Path(path).read_text())["episodes"]
+        result = json.loads(Path(path).read_text())
+        eps = result["episodes"]
+        experts = (expert_onsets(result["task"], [e["env_seed"] for e in eps], dims, args.threshold)
+                   if args.expert else {})
         print(f"{path}:")
-        onsets = [o for o in (_episode_onset(e, dims, args.threshold) for e in eps) if o is not None]
+        onsets = [o for o in (_episode_onset(e, dims, args.threshold, experts.get(e["env_seed"]))
+                              for e in eps) if o is not None]
         median = f"median onset {np.median(onsets):.0f}" if onsets else "no onset"
         print(f"  {median}, {sum(lo <= o <= hi for o in onsets)}/{len(eps)} within the demos' range, "
               f"success {sum(e['success'] for e in eps)}/{len(eps)}")
+        if experts:
+            _print_lag(eps, experts, dims, args.threshold)
+
+
+def _print_lag(eps: list[dict], experts: dict, dims, threshold: float) -> None:
+    """Policy onset minus the expert's on the same scene, split by the policy's success."""
+    for ok in (True, False):
+        pairs = [(onset_step(np.array(e["actions"]), dims, threshold), experts[e["env_seed"]]["onset"])
+                 for e in eps if e["success"] == ok]
+        lags = [p - x for p, x in pairs if p is not None and x is not None]
+        if lags:
+            print(f"  {'successes' if ok else 'failures'}: onset minus the expert's, median "
+                  f"{np.median(lags):+.0f} steps (min {min(lags):+d}, max {max(lags):+d}, "
+                  f"{len(lags)} episodes)")
 
 
 def main() -> None:
@@ -288,6 +339,9 @@ def main() -> None:
     o.add_argument("--evals", nargs="+", required=True)
     o.add_argument("--demos", required=True)
     o.add_argument("--threshold", type=float, default=ARM_THRESHOLD)
+    o.add_argument("--expert", action="store_true",
+                   help="also run the scripted expert on each episode's env seed (its onset beside "
+                        "the policy's)")
     for name in ("teacher", "heldout", "rollouts", "ood", "onset"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)

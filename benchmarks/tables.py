@@ -105,12 +105,21 @@ def hold_of(a, task: str) -> int:
 def config(cell: Cell, a) -> dict:
     """What decides a cell's result, hashed into its config_key; machine, paths, threads and commit do not."""
     policy, overrides = METHODS[cell.table, cell.label]
-    return {"policy": policy, "overrides": overrides,
+    return {"policy": policy, "overrides": overrides, "model": model_config(policy, overrides),
             "train": {"preset": PRESET, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
                       "warmup": a.warmup},
             "demos": {"task": cell.task, "n": a.demos, "first_seed": DEMO_SEED,
                       "hold": hold_of(a, cell.task)},
             "eval": {"task": cell.task, "seed": a.eval_seed, "episodes": a.episodes, "execute": a.execute}}
+
+
+def model_config(policy: str, overrides: list[str]) -> dict:
+    """The preset's config with the row's overrides, as training resolves it: a preset changed since a cell
+    was made changes its key, so the cell is not silently reused."""
+    from incom.config import parse_overrides, replace, to_dict
+    from incom.policies import policy_class
+    cfg = replace(policy_class(policy).preset_config(PRESET), **parse_overrides(overrides))
+    return json.loads(json.dumps(to_dict(cfg)))  # as a cell's JSON reads back (tuples are lists)
 
 
 def config_key(cfg: dict) -> str:

@@ -12,6 +12,8 @@ import matplotlib.pyplot as plt
 import pytest
 
 from incom import cli, viz
+from incom.config import to_dict
+from incom.policies.incom import PRESETS, InComPolicy
 
 spec = importlib.util.spec_from_file_location("tables",
                                               Path(__file__).parents[2] / "benchmarks" / "tables.py")
@@ -82,6 +84,8 @@ def test_a_cell_json_holds_its_run(tmp_path, calls):
     cell = _cell(tmp_path)
     assert (cell["table"], cell["row"], cell["task"], cell["train_seed"]) == ("1", "InCoM", "close", 1)
     assert cell["config_key"] == tables.config_key(cell["config"])
+    preset = json.loads(json.dumps(to_dict(InComPolicy.preset_config("tiny"))))
+    assert cell["config"].pop("model") == preset
     assert cell["config"] == {
         "policy": "incom", "overrides": [],
         "train": {"preset": "tiny", "steps": 8, "batch_size": 16, "lr": 3e-4, "warmup": 100},
@@ -121,6 +125,13 @@ def test_another_config_is_an_error_unless_redo(tmp_path, calls, monkeypatch):
     with pytest.raises(SystemExit, match=r"overrides \[\], now \['fusion=qformer'\]"):
         _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8", "--render")
     assert calls == ["collect", "train", "eval"]  # the errors come before anything runs
+
+
+def test_a_changed_preset_is_another_config(tmp_path, calls, monkeypatch):
+    _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8")
+    monkeypatch.setitem(PRESETS["tiny"], "flow_samples", 2)
+    with pytest.raises(SystemExit, match=r"incom_s1\.json \(model\.flow_samples 4, now 2\)"):
+        _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8", "--render")
 
 
 def test_redo_runs_another_configs_cell_again(tmp_path, calls):
