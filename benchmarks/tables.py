@@ -35,6 +35,8 @@ from typing import NamedTuple
 
 from tqdm import tqdm
 
+from incom.envs import EXPERT_VERSION
+
 ROOT = Path(__file__).resolve().parent.parent
 INCOM = [sys.executable, "-m", "incom"]
 PRESET = "tiny"
@@ -109,7 +111,7 @@ def config(cell: Cell, a) -> dict:
             "train": {"preset": PRESET, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
                       "warmup": a.warmup},
             "demos": {"task": cell.task, "n": a.demos, "first_seed": DEMO_SEED,
-                      "hold": hold_of(a, cell.task)},
+                      "hold": hold_of(a, cell.task), "expert": EXPERT_VERSION},
             "eval": {"task": cell.task, "seed": a.eval_seed, "episodes": a.episodes, "execute": a.execute}}
 
 

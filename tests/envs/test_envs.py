@@ -128,6 +128,33 @@ def test_expert_succeeds(lite_env, task):
 
 
 @pytest.mark.sim
+@pytest.mark.parametrize("task", ["open", "close"])
+def test_drawer_expert_reaches_while_the_base_drives(lite_env, task):
+    """The reach starts far from the base goal (version 1 waited until it was within 0.3 m)."""
+    from incom.envs.experts import Expert
+    env = lite_env(task, render=False).env
+    env.reset(seed=0)
+    expert = Expert(env.unwrapped)
+    for _ in range(20):
+        action = expert.act()
+        if np.abs(action[:7]).mean() > 0.3:  # the reach has started
+            break
+        env.step(action)
+    assert np.abs(action[:7]).mean() > 0.3
+    assert np.linalg.norm(expert.base_goal[:2] - expert.qpos()[:2]) > 0.5
+
+
+def test_a_folder_of_another_expert_version_is_not_resumed(tmp_path):
+    from incom.envs.collect import _load_progress
+    progress = {"env_id": "HabLiteClose-v0", "perturbation": None, "hold": 0, "attempted": {"0": True}}
+    (tmp_path / PROGRESS).write_text(json.dumps(progress))  # written before the version was: version 1
+    with pytest.raises(ValueError, match=f"expert version 1, this incom's is {E.EXPERT_VERSION}"):
+        _load_progress(tmp_path, "HabLiteClose-v0", None, 0)
+    (tmp_path / PROGRESS).write_text(json.dumps(progress | {"expert": E.EXPERT_VERSION}))
+    assert _load_progress(tmp_path, "HabLiteClose-v0", None, 0) == {0: True}
+
+
+@pytest.mark.sim
 def test_collect_h5_roundtrip_and_resume(lite_env, tmp_path):
     env = lite_env("place")
     stats = collect_demos("place", 1, tmp_path, seed=0, env=env.env)
@@ -184,6 +211,7 @@ def test_hold_records_steps_past_the_first_success_and_is_part_of_the_folder(lit
     assert success[first] and not success[:first].any() and len(success) == first + 6
     assert np.abs(actions[first + 1:, :7]).mean() < 0.05  # the expert holds the arm (nearly) still at rest
     assert json.loads((tmp_path / PROGRESS).read_text())["hold"] == 5
+    assert json.loads((tmp_path / PROGRESS).read_text())["expert"] == E.EXPERT_VERSION
     with pytest.raises(ValueError, match="--hold"):  # no mix of demos with and without the finish
         collect_demos("place", 2, tmp_path, seed=0, env=env.env)
 

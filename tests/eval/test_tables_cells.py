@@ -13,6 +13,7 @@ import pytest
 
 from incom import cli, viz
 from incom.config import to_dict
+from incom.envs import EXPERT_VERSION
 from incom.policies.incom import PRESETS, InComPolicy
 
 spec = importlib.util.spec_from_file_location("tables",
@@ -89,7 +90,7 @@ def test_a_cell_json_holds_its_run(tmp_path, calls):
     assert cell["config"] == {
         "policy": "incom", "overrides": [],
         "train": {"preset": "tiny", "steps": 8, "batch_size": 16, "lr": 3e-4, "warmup": 100},
-        "demos": {"task": "close", "n": 30, "first_seed": 1000, "hold": 0},
+        "demos": {"task": "close", "n": 30, "first_seed": 1000, "hold": 0, "expert": EXPERT_VERSION},
         "eval": {"task": "close", "seed": 1, "episodes": 20, "execute": 4}}
     train, ev = cell["train"], cell["eval"]
     assert all(x in train["command"] for x in (" train ", "--seed 1", "--steps 8", "--threads 1"))

@@ -13,6 +13,10 @@ TASKS = ("pick", "place", "open", "close")
 GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0",
            "close": "HabLiteClose-v0"}
 MAX_EPISODE_STEPS = 200
+# The scripted experts' behaviour version (incom.envs.experts): demos of another version are other data, so
+# incom collect will not resume their folder and benchmarks/tables.py's cells key on it. 2: open/close reach
+# while driving (version 1 waited for the base to come within 0.3 m).
+EXPERT_VERSION = 2
 # ManiSkill's logger (its name ends in a space) and the line it logs at every RecordEpisode when mani_skill
 # came from a wheel: about mani_skill's install, nothing a user can act on, once per collected episode.
 MANI_SKILL_LOGGER = "mani_skill "

@@ -41,12 +41,14 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
     import numpy as np
     from mani_skill.utils.wrappers.record import RecordEpisode
 
+    from incom.envs import EXPERT_VERSION
     from incom.envs.experts import Expert
 
     tmp = f".tmp_{episode_name(gym_id, seed)}"
     rec = RecordEpisode(env, str(out), trajectory_name=tmp, save_video=False, save_on_reset=False,
                         record_reward=True, source_type="motionplanning",
-                        source_desc="incom scripted expert (privileged state + pinocchio IK)")
+                        source_desc=f"incom scripted expert v{EXPERT_VERSION} "
+                                    "(privileged state + pinocchio IK)")
     try:
         rec.reset(seed=seed)
         expert = Expert(rec.unwrapped)
@@ -81,6 +83,7 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
 
 
 def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int) -> dict[int, bool]:
+    from incom.envs import EXPERT_VERSION
     path = out / PROGRESS
     if not path.exists():
         return {}
@@ -95,6 +98,9 @@ def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int) -> d
     if data.get("perturbation") != perturb:
         raise ValueError(f"{path}: folder was collected with perturbation {data.get('perturbation')}, "
                          f"now {perturb}; use another --out")
+    if data.get("expert", 1) != EXPERT_VERSION:  # progress files before the version was written: 1
+        raise ValueError(f"{path}: folder holds demos of expert version {data.get('expert', 1)}, this "
+                         f"incom's is {EXPERT_VERSION} (another behaviour); use another --out")
     if data.get("hold", 0) != hold:
         raise ValueError(f"{path}: folder was collected with --hold {data.get('hold', 0)}, now {hold}; "
                          "use another --out")
@@ -103,8 +109,10 @@ def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int) -> d
 
 def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: dict | None,
                    hold: int) -> None:
+    from incom.envs import EXPERT_VERSION
     tmp = out / f"{PROGRESS}.tmp"
     tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb, "hold": hold,
+                               "expert": EXPERT_VERSION,
                                "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
     os.replace(tmp, out / PROGRESS)
 

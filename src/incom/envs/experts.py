@@ -2,7 +2,9 @@
 
 Each expert drives the base to a pre-manipulation pose with a P-controller on the virtual base joints, then
 moves the arm along IK waypoints (SAPIEN's pinocchio model) and emits ``pd_joint_delta_pos`` actions in
-[-1, 1] (arm/body: +-1 = +-0.1 rad per step; gripper absolute; base +-1 m/s, +-pi rad/s).
+[-1, 1] (arm/body: +-1 = +-0.1 rad per step; gripper absolute; base +-1 m/s, +-pi rad/s). The drawer experts
+start their reach at once, while the base drives (its IK plans for the base goal): the reach turns the wrist
+~2.8 rad at ~0.04 rad a step, and waiting for the base first filled up to 193 of open's 200 steps.
 """
 
 from __future__ import annotations
@@ -158,11 +160,13 @@ class Expert:
         """Face +x (towards the table/counter), ``standoff`` metres behind ``target_xy``."""
         return np.array([target_xy[0] - standoff, target_xy[1], 0.0])
 
-    def _drive(self, target_xy, standoff):
+    def _drive(self, target_xy, standoff, wait: bool = True):
+        """Set the base goal once; the stage ends when the base is near it, or at once without ``wait`` (the
+        base keeps driving to it under the P-controller while the next stages run)."""
         def go():
             if self.base_goal is None:
                 self.base_goal = self.base_pose_for(target_xy(), standoff)
-            return self.base_near()
+            return self.base_near() or not wait
         return go
 
     def _wait(self, n):
@@ -236,7 +240,7 @@ class Expert:
 
     def _open(self):
         return [
-            self._drive(lambda: self.env.handle_pose().p[:2], 0.72),
+            self._drive(lambda: self.env.handle_pose().p[:2], 0.72, wait=False),
             self._plan(lambda: [self.ik(self._handle(-0.12), REST_ARM)], wait_base=False),
             self._plan(lambda: self.line(self._handle(-0.12), self._handle(0.0), self.arm_goal)),
             self._set(gripper=CLOSE), self._wait(6),
@@ -245,7 +249,7 @@ class Expert:
 
     def _close(self):
         return [
-            self._drive(lambda: self.env.handle_pose().p[:2], 0.72),
+            self._drive(lambda: self.env.handle_pose().p[:2], 0.72, wait=False),
             self._plan(lambda: [self.ik(self._handle(-0.12), REST_ARM)], wait_base=False),
             self._plan(lambda: self.line(self._handle(-0.12), self._handle(-0.02), self.arm_goal)),
             self._pull(+1), self._wait(1000),
