@@ -95,6 +95,8 @@ CASES = {
     "bench latency --device cuda": (["bench", "latency", "--device", "cuda"], "--device cuda"),
     "bench unknown policy": (["bench", "train-step", "--policy", "nopol"], "unknown policy 'nopol'"),
     "bench missing --data": (["bench", "train-step", "--policy", "mlp", "--data", NOPE], NOPE),
+    "bench --compile unknown": (["bench", "train-step", "--policy", "mlp", "--compile", "nope"],
+                                "--compile nope: MLPPolicy has no such submodule (top level: "),
     "plot missing eval json": (["plot", "scale-weights", "--eval", NOPE], NOPE),
     "plot text file as results": (["plot", "success", "--results", "{r}/notes.txt"], "{r}/notes.txt"),
     "plot missing image": (["plot", "attention", "--preset", "tiny", "--image", NOPE], NOPE),

@@ -63,6 +63,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     ts.add_argument("--warmup", type=int, default=2)
     ts.add_argument("--threads", type=int, default=None,
                     help="default: the cores idle at start-up (incom.threads)")
+    ts.add_argument("--compile", nargs="+", default=[], metavar="SUBMODULE",
+                    help="torch.compile these submodules in place (dotted names, e.g. head.net vision); the "
+                         "warm-up steps then include the compilation")
     ts.add_argument("--json", dest="json_path", help="write the figures (with command, machine, load) here")
 
 
@@ -305,6 +308,18 @@ def _batches(policy, dataset, args):
         yield batch, (time.perf_counter() - t0) * 1000
 
 
+def compile_submodules(policy, names: list[str]) -> None:
+    """``torch.compile`` each named submodule in place (``nn.Module.compile``); an unknown name is an error
+    that lists the top-level ones."""
+    for name in names:
+        try:
+            policy.get_submodule(name).compile()
+        except AttributeError:
+            top = ", ".join(n for n, _ in policy.named_children())
+            raise ValueError(f"--compile {name}: {type(policy).__name__} has no such submodule "
+                             f"(top level: {top})") from None
+
+
 def _train_step(policy, optimizer, batch) -> dict:
     """One step as incom train takes it (gradients clipped at its default norm 1); ms per phase."""
     t0 = time.perf_counter()
@@ -429,6 +444,7 @@ def train_step_main(args) -> int:
     torch.manual_seed(0)
     policy, dataset = _policy_and_data(args)
     policy.train()
+    compile_submodules(policy, args.compile)
     optimizer = make_optimizer((p for p in policy.parameters() if p.requires_grad), lr=1e-4)  # train's --lr
     batches = _batches(policy, dataset, args)
     steps = []
@@ -439,7 +455,7 @@ def train_step_main(args) -> int:
             steps.append({"loader_ms": loader_ms, **phases})
     result = {"command": " ".join(sys.argv), "policy": args.policy, "preset": args.preset, "set": args.set,
               "batch_size": args.batch_size, "data": args.data, "num_workers": args.num_workers,
-              "after_epoch": args.after_epoch, "point_plan": args.point_plan,
+              "after_epoch": args.after_epoch, "point_plan": args.point_plan, "compile": args.compile,
               "repeats": args.repeats, "warmup": args.warmup, "threads": args.threads,
               "torch": torch.__version__,
               "machine": {"processor": platform.processor(), "machine": platform.machine(),

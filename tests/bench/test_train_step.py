@@ -89,3 +89,10 @@ def test_profiled_step_keeps_numerics():
     plain, profiled = trained(False), trained(True)
     for key, value in plain.items():
         assert torch.equal(value, profiled[key]), key
+
+
+def test_compile_wraps_the_named_submodules_in_place():
+    policy = make_policy("incom", "tiny")
+    bench.compile_submodules(policy, ["head.net", "vision"])
+    compiled = {n for n, m in policy.named_modules() if getattr(m, "_compiled_call_impl", None) is not None}
+    assert compiled == {"head.net", "vision"}
