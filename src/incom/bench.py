@@ -409,6 +409,13 @@ def _profiled_step(policy, optimizer, batch) -> tuple[dict, dict]:
     return phases, modules
 
 
+def _module_profile(policy, optimizer, batch) -> dict:
+    step, modules = _profiled_step(policy, optimizer, batch)
+    outside = {key: step[key] - sum(m[key] for m in modules.values())
+               for key in ("forward_ms", "backward_ms")}
+    return {"profiled_step": step, "modules": modules, "outside_modules": outside}
+
+
 def train_step_table(r: dict) -> str:
     source = f"--data {r['data']} ({r['num_workers']} workers)" if r["data"] else "one synthetic batch"
     source += "" if r.get("point_plan", True) else ", no point plan"
@@ -419,9 +426,11 @@ def train_step_table(r: dict) -> str:
               f"{r['batch_size']}, {source}, torch threads {r['threads']}; median of {r['repeats']} steps "
               f"after {r['warmup']} warm-up"), "", "| phase | ms |", "|---|---|"]
     lines += [f"| {label} | {r[key]:.1f} |" for key, label in phases]
-    lines += [f"\nsamples/s: {r['samples_per_s']:.1f}", "",
-              ("One profiled step (profiler overhead included), per top-level module: forward = time inside "
-               "calls to its modules, backward = its autograd nodes"), "",
+    lines += [f"\nsamples/s: {r['samples_per_s']:.1f}"]
+    if r["modules"] is None:
+        return "\n".join(lines + ["", "(no per-module profile: compiled submodules hide their calls)"])
+    lines += ["", ("One profiled step (profiler overhead included), per top-level module: forward = time "
+                   "inside calls to its modules, backward = its autograd nodes"), "",
               "| module | params M | forward ms | backward ms |", "|---|---|---|---|"]
     rows = [(name, f"{m['params_m']:.3f}", m) for name, m in r["modules"].items()]
     rows += [("(outside these modules)", "-", r["outside_modules"]),
@@ -464,10 +473,8 @@ def train_step_main(args) -> int:
               "params_m": sum(p.numel() for p in policy.parameters()) / 1e6, **_medians(steps)}
     result["step_ms"] = sum(result[k] for k in ("loader_ms", "forward_ms", "backward_ms", "optimizer_ms"))
     result["samples_per_s"] = args.batch_size / (result["step_ms"] / 1000)
-    result["profiled_step"], result["modules"] = _profiled_step(policy, optimizer, next(batches)[0])
-    result["outside_modules"] = {
-        key: result["profiled_step"][key] - sum(m[key] for m in result["modules"].values())
-        for key in ("forward_ms", "backward_ms")}
+    no_profile = {"profiled_step": None, "modules": None, "outside_modules": None}  # its scopes break compile
+    result |= no_profile if args.compile else _module_profile(policy, optimizer, next(batches)[0])
     print(train_step_table(result))
     if args.json_path:
         with open(args.json_path, "w") as f:

@@ -91,6 +91,12 @@ def test_profiled_step_keeps_numerics():
         assert torch.equal(value, profiled[key]), key
 
 
+def test_compiled_run_times_the_step_without_a_module_profile(tmp_path, capsys):
+    result = run(tmp_path, "--policy", "mlp", "--compile", "net")
+    assert result["compile"] == ["net"] and result["modules"] is None and result["samples_per_s"] > 0
+    assert "no per-module profile" in capsys.readouterr().out
+
+
 def test_compile_wraps_the_named_submodules_in_place():
     policy = make_policy("incom", "tiny")
     bench.compile_submodules(policy, ["head.net", "vision"])
