@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from incom.envs import MAX_EPISODE_STEPS, make_raw
-from incom.envs.experts import Expert
+from incom.envs.experts import Expert, rollout
 
 
 class ExpertV1(Expert):
@@ -25,12 +25,8 @@ class ExpertV1(Expert):
 
 
 def first_success(env, cls, seed: int) -> int | None:
-    env.reset(seed=seed)
-    expert = cls(env.unwrapped)
-    for t in range(MAX_EPISODE_STEPS):
-        if bool(env.step(expert.act())[-1]["success"]):
-            return t + 1
-    return None
+    success, steps = rollout(env, cls, seed=seed, max_steps=MAX_EPISODE_STEPS)
+    return steps if success else None
 
 
 def row(task: str, name: str, steps: list[int | None], seeds: list[int]) -> str:
