@@ -128,3 +128,37 @@ def test_a_policy_training_forward_leaves_the_error_for_its_logs():
     policy = make_policy("incom", "tiny")
     policy(random_batch(2, S=37, N=256))
     assert policy.fusion.sinkhorn_err.dim() == 0 and torch.isfinite(policy.fusion.sinkhorn_err)
+
+
+def counted(monkeypatch):
+    """The iterations each sinkhorn() call runs (two mat-vecs an iteration after the first)."""
+    calls = []
+    monkeypatch.setattr(sk, "_matvec", lambda m, v, f=sk._matvec: calls.append(1) or f(m, v))
+    return lambda: (len(calls) - 1) // 2 + (calls.clear() or 0)
+
+
+def test_a_sparser_check_runs_on_to_its_next_check_and_is_exactly_that_many_iterations(monkeypatch):
+    """What check_every saves a GPU is syncs, not arithmetic: the plan is the one of that many iterations."""
+    cost, (rows, cols) = affinity_cost((2, 96, 72), 10), masks(2, 96, 72)
+    iterations = counted(monkeypatch)
+    _, err = sinkhorn(cost, rows, cols)
+    every_one = iterations()
+    plan, sparse_err = sinkhorn(cost, rows, cols, check_every=8)
+    ran = iterations()
+    assert every_one > 8 and ran == -(-every_one // 8) * 8 and sparse_err <= err <= 1e-3
+    same, same_err = sinkhorn(cost, rows, cols, iters=ran, tol=0)
+    assert torch.equal(plan, same) and torch.equal(sparse_err, same_err)
+
+
+def test_the_last_iteration_is_always_checked():
+    cost = affinity_cost((2, 96, 72), 10)
+    _, err = sinkhorn(cost, iters=7, tol=0, check_every=5)
+    assert torch.equal(err, sinkhorn(cost, iters=7, tol=0, check_every=1)[1]) and err > 1e-3
+
+
+def test_check_cadence_defaults_by_device_and_refuses_nonsense():
+    assert sk._check_every(None, torch.device("cpu")) == 1
+    assert sk._check_every(None, torch.device("cuda")) == sk.ACCELERATOR_CHECK_EVERY > 1
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="check_every"):
+            sinkhorn(affinity_cost((1, 4, 5), 1), check_every=bad)
