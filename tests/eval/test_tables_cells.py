@@ -130,8 +130,8 @@ def test_another_config_is_an_error_unless_redo(tmp_path, calls, monkeypatch):
 
 def test_a_changed_preset_is_another_config(tmp_path, calls, monkeypatch):
     _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8")
-    monkeypatch.setitem(PRESETS["tiny"], "flow_samples", 2)
-    with pytest.raises(SystemExit, match=r"incom_s1\.json \(model\.flow_samples 4, now 2\)"):
+    monkeypatch.setitem(PRESETS["tiny"], "flow_samples", 3)
+    with pytest.raises(SystemExit, match=r"incom_s1\.json \(model\.flow_samples 2, now 3\)"):
         _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8", "--render")
 
 

@@ -158,9 +158,10 @@ PRESETS = {
     # CPU size: a 4-layer 128-d random-init ViT at 84² (fully fine-tuned: random weights have nothing to
     # preserve), levels = layers 2/3/4, 128-d model. Deviations for learning in a CPU budget
     # (benchmarks/results/learning.md): adaLN conditioning of DCFM on the proprio alone (h_t still sets the
-    # scale weights; with h_t in it the policy copies its action history), 4 flow draws per encoded
-    # observation, x-prediction, sampling at temperature 0.6, 32 voxel tokens a level.
-    "tiny": {"dim": 128, "decoder_heads": 4, "proprio_dim": 37, "adaln": True, "flow_samples": 4,
+    # scale weights; with h_t in it the policy copies its action history), 2 flow draws per encoded
+    # observation (4 closed as often, 1.24x slower: train_step.md), x-prediction, sampling at temperature
+    # 0.6, 32 voxel tokens a level.
+    "tiny": {"dim": 128, "decoder_heads": 4, "proprio_dim": 37, "adaln": True, "flow_samples": 2,
              "intent_token": False, "flow_prediction": "sample", "flow_temperature": 0.6,
              "vision": VisionConfig(hidden_size=128, num_heads=4, num_layers=4, levels=(2, 3, 4),
                                     image_size=84, finetune="full"),
