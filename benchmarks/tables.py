@@ -35,6 +35,7 @@ from typing import NamedTuple
 
 from tqdm import tqdm
 
+from incom.checkpoint import latest_checkpoint, load_trainer_state
 from incom.envs import EXPERT_VERSION
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -69,8 +70,9 @@ LEGEND = ("Success once (MS-HAB's main metric): `k/n ±b (p %)`, k successes in 
           "pooled over the training seeds, ±b one binomial standard deviation in successes, √(n·p·(1−p)) "
           "(20 episodes at 50 %: ±2.2), p = k/n; `end k/n`: success at the episode's end. `not run`: no cell "
           "yet; `1 of 2 seeds`: some training seeds have no cell yet. `mean %` averages the row's tasks once "
-          "every cell has run. Train min: mean training wall-clock minutes of a cell (* a cell resumed a "
-          "killed run: its minutes are the last sitting's).")
+          "every cell has run. Train min: mean training wall-clock minutes of a cell, summed over a resumed "
+          "run's sittings (* a cell resumed a run whose checkpoints do not record them: its minutes are the "
+          "last sitting's).")
 
 
 class Cell(NamedTuple):
@@ -229,7 +231,8 @@ def run_cell(cell: Cell, a) -> dict:
 
 
 def train(cell: Cell, cfg: dict, work: Path, a) -> dict:
-    """Train under ``work``, resuming a killed run from its checkpoint; what ran and how long it took."""
+    """Train under ``work``, resuming a killed run from its checkpoint; what ran and how long it took (the
+    run's own training seconds over every sitting where its checkpoint has them, else this sitting's)."""
     t, demos = cfg["train"], demo_dir(a, cell.task)
     cmd = INCOM + ["train", "--data", rel(demos), "--policy", cfg["policy"], "--preset", t["preset"],
                    "--out", rel(work / "run"), "--steps", str(t["steps"]),
@@ -241,9 +244,17 @@ def train(cell: Cell, cfg: dict, work: Path, a) -> dict:
     cmd += ["--resume"] if resumed else []
     t0 = time.perf_counter()
     run(cmd, work / "log.txt", a.threads)
-    seconds = round(time.perf_counter() - t0, 1)
+    sitting = round(time.perf_counter() - t0, 1)
+    own = own_seconds(work / "run")
     return {"command": shlex.join(cmd), "threads": a.threads, "demos": rel(demos),
-            "demo_seeds": demo_seeds(demos), "seconds": seconds, "resumed": resumed}
+            "demo_seeds": demo_seeds(demos), "seconds": sitting if own is None else round(own, 1),
+            "seconds_of": "sitting" if own is None else "run", "resumed": resumed}
+
+
+def own_seconds(run_dir: Path) -> float | None:
+    """The training seconds the run's newest checkpoint records over all its sittings (None: not recorded)."""
+    ckpt = latest_checkpoint(run_dir)
+    return None if ckpt is None else load_trainer_state(ckpt).get("train_seconds")
 
 
 def evaluate(cell: Cell, cfg: dict, work: Path, a) -> tuple[dict, dict]:
@@ -335,8 +346,13 @@ def pooled(cells: list[dict]) -> dict:
             "n": sum(c["success_once"]["episodes"] for c in cells),
             "end": None if None in ends else sum(e["successes"] for e in ends), "seeds": len(cells),
             "train_min": sum(c["train"]["seconds"] for c in cells) / 60 / len(cells),
-            "resumed": any(c["train"]["resumed"] for c in cells),
+            "resumed": any(sitting_only(c["train"]) for c in cells),
             "failures": sum((Counter(c["failures"]) for c in cells), Counter())}
+
+
+def sitting_only(train: dict) -> bool:
+    """A resumed run's seconds are the last sitting's when its checkpoints predate ``train_seconds``."""
+    return train["resumed"] and train.get("seconds_of", "sitting") == "sitting"
 
 
 def success_text(p: dict | None, seeds: int) -> str:

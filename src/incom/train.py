@@ -215,11 +215,19 @@ def _scalars(loss: torch.Tensor, logs: dict) -> dict[str, float]:
 
 
 class _Run:
-    """The live training objects of one process; ``state()`` / ``load()`` are what a checkpoint holds."""
+    """The live training objects of one process; ``state()`` / ``load()`` are what a checkpoint holds.
+    ``train_seconds``: the training loop's wall-clock over every sitting (None once a checkpoint that predates
+    it was resumed), so a resumed run still tells how long it trained."""
 
     def __init__(self, args, accelerator, policy, ema, optimizer, scheduler, sampler_meta):
         self.args, self.acc, self.policy, self.ema = args, accelerator, policy, ema
         self.optimizer, self.scheduler, self.sampler_meta = optimizer, scheduler, sampler_meta
+        self.seconds_before, self.loop_start = 0.0, time.perf_counter()
+
+    def train_seconds(self) -> float | None:
+        if self.seconds_before is None:
+            return None
+        return self.seconds_before + time.perf_counter() - self.loop_start
 
     def state(self, step: int) -> dict:
         from accelerate.utils import gather_object
@@ -235,6 +243,7 @@ class _Run:
             "rng": gather_object([rng_state()]),
             "sampler": self.sampler_meta,
             "args": _config_of(self.args),
+            "train_seconds": self.train_seconds(),
         }
 
     def load(self, state: dict, ckpt: Path) -> None:
@@ -248,6 +257,7 @@ class _Run:
         if self.ema is not None:
             self.ema.load_state_dict(state["ema"])
         self.optimizer.load_state_dict(state["optimizer"])
+        self.seconds_before = state.get("train_seconds")
         self.scheduler.load_state_dict(state["scheduler"])
         if state["scaler"] is not None and self.acc.scaler is not None:
             self.acc.scaler.load_state_dict(state["scaler"])
@@ -351,7 +361,10 @@ def main(args: argparse.Namespace) -> int:
     if state is not None:
         _restore_rng(state["rng"], acc, args.seed + start)
     _loop(run, loader, start, out)
-    acc.print(f"incom train: {args.steps} steps done; newest checkpoint {latest_checkpoint(out)}")
+    seconds = run.train_seconds()
+    acc.print(f"incom train: {args.steps} steps done ({'?' if seconds is None else f'{seconds:.1f}'} s of "
+              f"training over every sitting); "
+              f"newest checkpoint {latest_checkpoint(out)}")
     return 0
 
 
@@ -384,6 +397,7 @@ def _loop(run: _Run, loader: DataLoader, start: int, out: Path) -> None:
                dynamic_ncols=True)
     run.policy.train()
     batches, t0, step = iter(loader), time.perf_counter(), start
+    run.loop_start = t0
     while step < args.steps:
         batch = batch_to(next(batches), acc.device)
         loss, logs = run.policy(batch)

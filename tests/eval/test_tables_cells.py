@@ -96,6 +96,7 @@ def test_a_cell_json_holds_its_run(tmp_path, calls):
     assert all(x in train["command"] for x in (" train ", "--seed 1", "--steps 8", "--threads 1"))
     assert train["demo_seeds"] == list(range(1000, 1030)) and train["demos"].endswith("demos/close")
     assert train["threads"] == 1 and not train["resumed"] and train["seconds"] >= 0
+    assert train["seconds_of"] == "sitting"  # the fake run wrote no checkpoint to tell its own
     assert " eval " in ev["command"] and "--seeds 1" in ev["command"] and "--episodes 20" in ev["command"]
     assert ev["env_seeds"] == [100_000, 100_019] and ev["seconds"] >= 0
     assert set(cell["commit"]) == {"hash", "dirty"} and cell["commit"]["hash"]
@@ -107,6 +108,18 @@ def test_a_cell_json_holds_its_run(tmp_path, calls):
     assert [p.name for p in (tmp_path / "cells").rglob("*") if p.is_file()] == ["incom_s1.json"]  # no .tmp
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["tables.md"]  # run outputs stay under --work
     assert list((tmp_path / "work" / "close").glob("incom_s1_*/run"))
+
+
+def test_a_resumed_cell_reports_its_runs_own_training_seconds(tmp_path, calls, monkeypatch):
+    cell, a = tables.Cell("1", "InCoM", "close", 1), tables.parse_args(["--steps", "8"])
+    work = tmp_path / "work" / "close" / f"incom_s1_{tables.config_key(tables.config(cell, a))}"
+    (work / "run" / "checkpoints").mkdir(parents=True)  # as a killed run leaves it
+    monkeypatch.setattr(tables, "own_seconds", lambda run_dir: 1234.56 if run_dir == work / "run" else None)
+    _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8")
+    train = _cell(tmp_path)["train"]
+    assert "--resume" in train["command"] and train["resumed"]
+    assert (train["seconds"], train["seconds_of"]) == (1234.6, "run")
+    assert "| InCoM | close | 1 of 1 | 20.6 |" in (tmp_path / "out" / "tables.md").read_text()  # no *
 
 
 def test_a_finished_cell_is_skipped(tmp_path, calls, monkeypatch, capsys):

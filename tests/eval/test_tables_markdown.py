@@ -12,11 +12,14 @@ tables = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tables)
 
 
-def _cell(successes, at_end=None, failures=None, resumed=False):
-    """The fields of a cell JSON that tables.md reads (20 episodes, 10 training minutes)."""
+def _cell(successes, at_end=None, failures=None, resumed=False, seconds_of=None):
+    """The fields of a cell JSON that tables.md reads (20 episodes, 10 training minutes); ``seconds_of``
+    absent as in the cells written before runs recorded their own training seconds."""
+    train = {"seconds": 600.0, "resumed": resumed}
+    train |= {} if seconds_of is None else {"seconds_of": seconds_of}
     return {"success_once": {"successes": successes, "episodes": 20},
             "success_at_end": None if at_end is None else {"successes": at_end, "episodes": 20},
-            "train": {"seconds": 600.0, "resumed": resumed}, "failures": failures or {}}
+            "train": train, "failures": failures or {}}
 
 
 def _line(lines, start):
@@ -32,7 +35,7 @@ def test_markdown_pools_seeds_marks_missing_and_averages_complete_rows():
     found = {("InCoM", "pick", 1): _cell(10, 8, {"no_grasp": 6, "dropped": 4}),
              ("InCoM", "pick", 2): _cell(10, 9, {"no_grasp": 5}),
              ("InCoM", "close", 1): _cell(5), ("InCoM", "close", 2): _cell(5, resumed=True),
-             ("DP", "pick", 1): _cell(0),
+             ("DP", "pick", 1): _cell(0, resumed=True, seconds_of="run"),
              ("w/o DARM (Q-Former)", "close", 1): _cell(15), ("w/o DARM (Q-Former)", "close", 2): _cell(15)}
     md = tables.markdown(found, {"1": ["pick", "close"], "3": ["close"]}, [1, 2], "<!-- header -->")
     lines = md.splitlines()
@@ -45,7 +48,7 @@ def test_markdown_pools_seeds_marks_missing_and_averages_complete_rows():
     assert lines.index(floor) < lines.index(_line(lines, "| ACT |")) < lines.index(incom)  # the floor first
     assert _line(lines, "| InCoM | pick |") == "| InCoM | pick | 2 of 2 | 10.0 | `no_grasp` 11, `dropped` 4 |"
     assert _line(lines, "| InCoM | close |") == "| InCoM | close | 2 of 2 | 10.0 * | none |"  # * resumed
-    assert _line(lines, "| DP | pick |") == "| DP | pick | 1 of 2 | 10.0 | none |"
+    assert _line(lines, "| DP | pick |") == "| DP | pick | 1 of 2 | 10.0 | none |"  # its run's own seconds
     ref = _line(lines, "| InCoM (full")  # Table 3: the full model's Table 1 cells first
     assert ref == "| InCoM (full, from Table 1) | 10/40 ±2.7 (25.0 %) | 25.0 |"
     darm = _line(lines, "| w/o DARM")

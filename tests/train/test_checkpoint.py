@@ -210,3 +210,22 @@ def test_resume_skips_corrupt_newest_cleans_leftovers_and_accepts_data_slash(tmp
     assert not any(p.exists() for p in junk)
     assert [p.name for p in ck.list_checkpoints(run)] == ["step_0000004", "step_0000006"]
     ck.verify_checkpoint(root / "step_0000004")  # the corrupt one was rewritten by the resumed run
+
+
+def test_train_seconds_add_up_over_a_resume(tmp_path, fakes):
+    """The trainer state carries the loop's wall-clock over sittings, so a resumed run still says how long it
+    trained (benchmarks/tables.py reads it); a checkpoint without it leaves the total unknown, not wrong."""
+    data = train_fakes.write_demo_dir(tmp_path / "demos", n=20)
+    run = tmp_path / "run"
+    common = ["--data", str(data), "--out", str(run), "--save-every", "2", "--keep", "5", *TINY]
+    assert cli_main(["train", "--steps", "4", *common]) == 0
+    root = run / "checkpoints"
+    first = [ck.load_trainer_state(root / f"step_000000{s}")["train_seconds"] for s in (2, 4)]
+    assert 0 < first[0] < first[1]
+    assert cli_main(["train", "--steps", "6", "--resume", *common]) == 0
+    assert ck.load_trainer_state(root / "step_0000006")["train_seconds"] > first[1]
+    state = ck.load_trainer_state(root / "step_0000006")
+    del state["train_seconds"]  # as a checkpoint written before it was recorded
+    ck.save_checkpoint(run, 6, train_fakes.MLPPolicy.load(root / "step_0000006" / "policy"), state, keep=5)
+    assert cli_main(["train", "--steps", "8", "--resume", *common]) == 0
+    assert ck.load_trainer_state(root / "step_0000008")["train_seconds"] is None
