@@ -1,6 +1,6 @@
 """Object coverage of the policy's input on pick/place demos (issue 25): is the object in the points, in c?
-On open/close demos the "object" is the drawer handle (the env's obj_pose_wrt_base there) and every frame counts
-(is_grasped flags only the table object).
+On open/close demos the "object" is the drawer handle (the env's obj_pose_wrt_base there) and every frame
+counts (is_grasped flags only the table object).
 
 For every --stride-th frame before the first grasp of each demo, from the object's base-frame pose
 (obs/extra/obj_pose_wrt_base: privileged, read only here, never by a policy): the points of the policy's cloud

@@ -37,6 +37,7 @@ from tqdm import tqdm
 
 from incom.checkpoint import latest_checkpoint, load_trainer_state
 from incom.envs import EXPERT_VERSION
+from incom.evaluate import closest_text
 
 ROOT = Path(__file__).resolve().parent.parent
 INCOM = [sys.executable, "-m", "incom"]
@@ -347,7 +348,8 @@ def pooled(cells: list[dict]) -> dict:
             "end": None if None in ends else sum(e["successes"] for e in ends), "seeds": len(cells),
             "train_min": sum(c["train"]["seconds"] for c in cells) / 60 / len(cells),
             "resumed": any(sitting_only(c["train"]) for c in cells),
-            "failures": sum((Counter(c["failures"]) for c in cells), Counter())}
+            "failures": sum((Counter(c["failures"]) for c in cells), Counter()),
+            "closest": closest_text([e for c in cells for e in c.get("episodes", [])])}
 
 
 def sitting_only(train: dict) -> bool:
@@ -373,7 +375,7 @@ def mean_text(pools: list[dict | None], seeds: int) -> str:
 def detail_line(name: str, task: str, p: dict, seeds: int) -> str:
     failures = ", ".join(f"`{k}` {v}" for k, v in p["failures"].most_common(3)) or "none"
     minutes = f"{p['train_min']:.1f}{' *' if p['resumed'] else ''}"
-    return f"| {name} | {task} | {p['seeds']} of {seeds} | {minutes} | {failures} |"
+    return f"| {name} | {task} | {p['seeds']} of {seeds} | {minutes} | {p['closest'] or '-'} | {failures} |"
 
 
 def section(table: str, found: dict, tasks: list[str], seeds: list[int]) -> list[str]:
@@ -389,8 +391,8 @@ def section(table: str, found: dict, tasks: list[str], seeds: list[int]) -> list
         lines.append(f"| {name} | " + " | ".join(success_text(p, len(seeds)) for p in pools)
                      + f" | {mean_text(pools, len(seeds))} |")
         details += [detail_line(name, t, p, len(seeds)) for t, p in zip(tasks, pools) if p is not None]
-    head = ["| method | task | training seeds | train min | most frequent failures (at the end) |",
-            "|---|---|---|---|---|"]
+    head = [("| method | task | training seeds | train min | closest gripper-target "
+             "| most frequent failures (at the end) |"), "|---|---|---|---|---|---|"]
     return lines + ([""] + head + details if details else []) + [""]
 
 

@@ -334,6 +334,13 @@ def failure_counts(records: list[dict], seeds) -> dict:
             "failures_seeds": {str(s): count([r for r in records if r["seed"] == s]) for s in seeds}}
 
 
+def closest_text(records: list[dict]) -> str | None:
+    """The episodes' closest gripper-target distances, "median M cm (min m)"; None where none is recorded."""
+    d = [r["outcome"]["closest_tcp_obj_dist"] for r in records
+         if (r.get("outcome") or {}).get("closest_tcp_obj_dist") is not None]
+    return f"median {100 * float(np.median(d)):.1f} cm (min {100 * min(d):.1f})" if d else None
+
+
 def _rates(records: list[dict], seeds, key: str) -> dict:
     """{"seeds": {seed: rate}, "mean", "std"} of ``key`` (all None where it was not measured)."""
     if any(r[key] is None for r in records):
@@ -367,7 +374,10 @@ def failures_line(result: dict) -> str:
         return ""
     n = len(result["episodes"])
     counts = ", ".join(f"`{k}` {v}" for k, v in failures.items()) or "none"
-    return f"\nWhy episodes were not a success at the end ({sum(failures.values())} of {n}): {counts}\n"
+    closest = closest_text(result["episodes"])
+    reach = "" if closest is None else f"; closest gripper-target distance {closest}"
+    why = f"Why episodes were not a success at the end ({sum(failures.values())} of {n})"
+    return f"\n{why}: {counts}{reach}\n"
 
 
 def _heldout_dataset(folders: list[str], config):
@@ -456,6 +466,8 @@ def main(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(result, indent=1))
     out.with_suffix(".md").write_text(markdown_table(result))
     at_end = "" if result["mean_at_end"] is None else f", at end {100 * result['mean_at_end']:.1f} %"
+    closest = closest_text(result["episodes"])
     print(f"{args.task}: success once {100 * result['mean']:.1f} ± {100 * result['std']:.1f} %{at_end} "
-          f"over seeds {args.seeds} ({args.episodes} episodes each) -> {out}")
+          f"over seeds {args.seeds} ({args.episodes} episodes each){'' if closest is None else '; closest '}"
+          f"{closest or ''} -> {out}")
     return 0

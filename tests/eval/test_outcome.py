@@ -3,6 +3,7 @@ counts in the result JSON, and where `incom eval` writes for a run and for its c
 
 import json
 
+import numpy as np
 import pytest
 import torch
 import train_fakes
@@ -166,6 +167,9 @@ def test_result_counts_failures_overall_and_per_seed(forward_policy, gap, expect
     assert ep["failure"] == expected and ep["outcome"]["timed_out"] and ep["outcome"]["grasped_ever"] is False
     assert json.loads(json.dumps(res))["failures"] == {expected: 4}
     assert f"Why episodes were not a success at the end (4 of 4): `{expected}` 4" in markdown_table(res)
+    closest = [100 * e["outcome"]["closest_tcp_obj_dist"] for e in res["episodes"]]
+    reach = f"; closest gripper-target distance median {np.median(closest):.1f} cm (min {min(closest):.1f})"
+    assert reach in markdown_table(res)
 
 
 def test_successes_count_no_failure(forward_policy):

@@ -119,7 +119,8 @@ def test_a_resumed_cell_reports_its_runs_own_training_seconds(tmp_path, calls, m
     train = _cell(tmp_path)["train"]
     assert "--resume" in train["command"] and train["resumed"]
     assert (train["seconds"], train["seconds_of"]) == (1234.6, "run")
-    assert "| InCoM | close | 1 of 1 | 20.6 |" in (tmp_path / "out" / "tables.md").read_text()  # no *
+    md = (tmp_path / "out" / "tables.md").read_text()
+    assert "| InCoM | close | 1 of 1 | 20.6 | median 20.0 cm (min 20.0) |" in md  # no *
 
 
 def test_a_finished_cell_is_skipped(tmp_path, calls, monkeypatch, capsys):
@@ -166,7 +167,8 @@ def test_tables_md_from_cells_pooled_over_seeds(tmp_path, calls, monkeypatch):
     assert "holds its own commands, commit and machine" in md
     assert "| InCoM | 9/40 ±2.6 (22.5 %) · end 7/40 | 22.5 |" in md  # √(40·0.225·0.775) = 2.6 successes
     assert "| MLP (floor) | not run | - |" in md
-    assert re.search(r"\| InCoM \| close \| 2 of 2 \| 0\.0 \| `never_near` 31, `lost:not_static` 2 \|", md)
+    failures = "`never_near` 31, `lost:not_static` 2"
+    assert f"| InCoM | close | 2 of 2 | 0.0 | median 20.0 cm (min 20.0) | {failures} |" in md
     (tmp_path / "cells" / "close" / "incom_s2.json").unlink()
     _no_runs(monkeypatch)
     assert _main(tmp_path, "--render") == 0  # from the cells alone

@@ -12,14 +12,16 @@ tables = importlib.util.module_from_spec(spec)
 spec.loader.exec_module(tables)
 
 
-def _cell(successes, at_end=None, failures=None, resumed=False, seconds_of=None):
+def _cell(successes, at_end=None, failures=None, resumed=False, seconds_of=None, closest=()):
     """The fields of a cell JSON that tables.md reads (20 episodes, 10 training minutes); ``seconds_of``
-    absent as in the cells written before runs recorded their own training seconds."""
+    absent as in the cells written before runs recorded their own training seconds; ``closest``: the
+    episodes' closest gripper-target distances (m) where any are given."""
     train = {"seconds": 600.0, "resumed": resumed}
     train |= {} if seconds_of is None else {"seconds_of": seconds_of}
     return {"success_once": {"successes": successes, "episodes": 20},
             "success_at_end": None if at_end is None else {"successes": at_end, "episodes": 20},
-            "train": train, "failures": failures or {}}
+            "train": train, "failures": failures or {},
+            "episodes": [{"outcome": {"closest_tcp_obj_dist": d}} for d in closest]}
 
 
 def _line(lines, start):
@@ -32,8 +34,8 @@ def test_binomial_sd_in_successes():
 
 
 def test_markdown_pools_seeds_marks_missing_and_averages_complete_rows():
-    found = {("InCoM", "pick", 1): _cell(10, 8, {"no_grasp": 6, "dropped": 4}),
-             ("InCoM", "pick", 2): _cell(10, 9, {"no_grasp": 5}),
+    found = {("InCoM", "pick", 1): _cell(10, 8, {"no_grasp": 6, "dropped": 4}, closest=(0.1, 0.3)),
+             ("InCoM", "pick", 2): _cell(10, 9, {"no_grasp": 5}, closest=(0.2, None)),
              ("InCoM", "close", 1): _cell(5), ("InCoM", "close", 2): _cell(5, resumed=True),
              ("DP", "pick", 1): _cell(0, resumed=True, seconds_of="run"),
              ("w/o DARM (Q-Former)", "close", 1): _cell(15), ("w/o DARM (Q-Former)", "close", 2): _cell(15)}
@@ -46,9 +48,10 @@ def test_markdown_pools_seeds_marks_missing_and_averages_complete_rows():
     floor = _line(lines, "| MLP (floor) |")
     assert floor == "| MLP (floor) | not run | not run | - |"
     assert lines.index(floor) < lines.index(_line(lines, "| ACT |")) < lines.index(incom)  # the floor first
-    assert _line(lines, "| InCoM | pick |") == "| InCoM | pick | 2 of 2 | 10.0 | `no_grasp` 11, `dropped` 4 |"
-    assert _line(lines, "| InCoM | close |") == "| InCoM | close | 2 of 2 | 10.0 * | none |"  # * resumed
-    assert _line(lines, "| DP | pick |") == "| DP | pick | 1 of 2 | 10.0 | none |"  # its run's own seconds
+    pick = "| InCoM | pick | 2 of 2 | 10.0 | median 20.0 cm (min 10.0) | `no_grasp` 11, `dropped` 4 |"
+    assert _line(lines, "| InCoM | pick |") == pick  # the median over both seeds' episodes
+    assert _line(lines, "| InCoM | close |") == "| InCoM | close | 2 of 2 | 10.0 * | - | none |"  # * resumed
+    assert _line(lines, "| DP | pick |") == "| DP | pick | 1 of 2 | 10.0 | - | none |"  # its run's own time
     ref = _line(lines, "| InCoM (full")  # Table 3: the full model's Table 1 cells first
     assert ref == "| InCoM (full, from Table 1) | 10/40 ±2.7 (25.0 %) | 25.0 |"
     darm = _line(lines, "| w/o DARM")
