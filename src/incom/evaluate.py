@@ -467,7 +467,7 @@ def main(args: argparse.Namespace) -> int:
     out.with_suffix(".md").write_text(markdown_table(result))
     at_end = "" if result["mean_at_end"] is None else f", at end {100 * result['mean_at_end']:.1f} %"
     closest = closest_text(result["episodes"])
+    reach = "" if closest is None else f"; closest {closest}"
     print(f"{args.task}: success once {100 * result['mean']:.1f} ± {100 * result['std']:.1f} %{at_end} "
-          f"over seeds {args.seeds} ({args.episodes} episodes each){'' if closest is None else '; closest '}"
-          f"{closest or ''} -> {out}")
+          f"over seeds {args.seeds} ({args.episodes} episodes each){reach} -> {out}")
     return 0

@@ -362,8 +362,8 @@ def main(args: argparse.Namespace) -> int:
         _restore_rng(state["rng"], acc, args.seed + start)
     _loop(run, loader, start, out)
     seconds = run.train_seconds()
-    acc.print(f"incom train: {args.steps} steps done ({'?' if seconds is None else f'{seconds:.1f}'} s of "
-              f"training over every sitting); "
+    took = "?" if seconds is None else f"{seconds:.1f}"
+    acc.print(f"incom train: {args.steps} steps done ({took} s of training over every sitting); "
               f"newest checkpoint {latest_checkpoint(out)}")
     return 0
 
