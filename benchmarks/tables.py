@@ -391,8 +391,8 @@ def section(table: str, found: dict, tasks: list[str], seeds: list[int]) -> list
         lines.append(f"| {name} | " + " | ".join(success_text(p, len(seeds)) for p in pools)
                      + f" | {mean_text(pools, len(seeds))} |")
         details += [detail_line(name, t, p, len(seeds)) for t, p in zip(tasks, pools) if p is not None]
-    head = [("| method | task | training seeds | train min | closest gripper-target "
-             "| most frequent failures (at the end) |"), "|---|---|---|---|---|---|"]
+    head = [("| method | task | training seeds | train min | closest gripper-target (place: object-goal "
+             "at the end) | most frequent failures (at the end) |"), "|---|---|---|---|---|---|"]
     return lines + ([""] + head + details if details else []) + [""]
 
 

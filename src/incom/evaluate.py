@@ -37,8 +37,8 @@ SEED_STRIDE = 100_000
 NEAR_M = 0.05  # tcp this close to the object (handle) centre could grasp it; the close expert gets to 0.039
 DRAWER_SUBTASKS = ("open", "close")
 # Each success term's info names: HabLite's first, then MS-HAB's where it differs (it reports no distances).
-TERMS = {"tcp_obj_dist": ("tcp_obj_dist",), "grasped": ("is_grasped",), "lifted": ("lifted",),
-         "at_goal": ("at_goal", "obj_at_goal"), "ee_rest": ("ee_rest",),
+TERMS = {"tcp_obj_dist": ("tcp_obj_dist",), "obj_goal_dist": ("obj_goal_dist",), "grasped": ("is_grasped",),
+         "lifted": ("lifted",), "at_goal": ("at_goal", "obj_at_goal"), "ee_rest": ("ee_rest",),
          "static": ("is_robot_static", "is_static"), "drawer_fraction": ("drawer_fraction",),
          "travel": ("articulation_open", "articulation_closed")}
 INFO_KEYS = ("success", *(name for names in TERMS.values() for name in names))
@@ -109,7 +109,8 @@ def episode_outcome(infos: list[dict], subtask: str, *, ran_to_length: bool) -> 
     """What an episode reached, from its infos (the reset's, then every step's; a term the env does not report
     gives None): ``closest_tcp_obj_dist`` (m, to the object or handle), ``timed_out`` (ran to the episode
     length, no success at the end), ``ee_rest_at_end``, ``static_at_end``; for pick/place ``grasped_ever``,
-    ``grasped_at_end``, ``dropped`` (:func:`dropped`), ``lifted_ever``, ``at_goal_at_end``; for open/close the
+    ``grasped_at_end``, ``dropped`` (:func:`dropped`), ``lifted_ever``, ``at_goal_at_end``,
+    ``obj_goal_dist_at_end`` (m, the object from its goal where the env reports it: place); for open/close the
     final ``drawer_fraction`` and ``enough_travel_at_end``. ``failure``: :func:`failure_label`."""
     if not infos:
         raise ValueError("episode_outcome needs at least the reset's info")
@@ -125,9 +126,14 @@ def episode_outcome(infos: list[dict], subtask: str, *, ran_to_length: bool) -> 
     else:
         out |= {"grasped_ever": _ever(infos, "grasped"), "grasped_at_end": _at_end(infos, "grasped"),
                 "dropped": dropped(infos), "lifted_ever": _ever(infos, "lifted"),
-                "at_goal_at_end": _at_end(infos, "at_goal")}
+                "at_goal_at_end": _at_end(infos, "at_goal"), "obj_goal_dist_at_end": _goal_dist(infos[-1])}
     out["failure"] = failure_label(out, subtask, success_once=any(success), success_at_end=success[-1])
     return out
+
+
+def _goal_dist(info: dict) -> float | None:
+    d = _term(info, "obj_goal_dist")
+    return None if d is None else round(float(d), 4)
 
 
 def failure_label(outcome: dict, subtask: str, *, success_once: bool, success_at_end: bool) -> str | None:
@@ -335,10 +341,24 @@ def failure_counts(records: list[dict], seeds) -> dict:
 
 
 def closest_text(records: list[dict]) -> str | None:
-    """The episodes' closest gripper-target distances, "median M cm (min m)"; None where none is recorded."""
-    d = [r["outcome"]["closest_tcp_obj_dist"] for r in records
-         if (r.get("outcome") or {}).get("closest_tcp_obj_dist") is not None]
+    """The episodes' closest gripper-target distances, "median M cm (min m)"; None where none is recorded.
+    Where an episode reports the object's distance from its goal at the end (place, whose gripper holds the
+    object all along), that distance instead: how far from the goal the object was left."""
+    d = [x for x in (target_distance(r.get("outcome") or {}) for r in records) if x is not None]
     return f"median {100 * float(np.median(d)):.1f} cm (min {100 * min(d):.1f})" if d else None
+
+
+def reach_text(records: list[dict]) -> str | None:
+    """:func:`closest_text` with what it measures in front (None where nothing is recorded)."""
+    text = closest_text(records)
+    goal = any((r.get("outcome") or {}).get("obj_goal_dist_at_end") is not None for r in records)
+    name = "object-goal distance at the end" if goal else "closest gripper-target distance"
+    return None if text is None else f"{name} {text}"
+
+
+def target_distance(outcome: dict) -> float | None:
+    goal = outcome.get("obj_goal_dist_at_end")
+    return goal if goal is not None else outcome.get("closest_tcp_obj_dist")
 
 
 def _rates(records: list[dict], seeds, key: str) -> dict:
@@ -374,8 +394,8 @@ def failures_line(result: dict) -> str:
         return ""
     n = len(result["episodes"])
     counts = ", ".join(f"`{k}` {v}" for k, v in failures.items()) or "none"
-    closest = closest_text(result["episodes"])
-    reach = "" if closest is None else f"; closest gripper-target distance {closest}"
+    reach = reach_text(result["episodes"])
+    reach = "" if reach is None else f"; {reach}"
     why = f"Why episodes were not a success at the end ({sum(failures.values())} of {n})"
     return f"\n{why}: {counts}{reach}\n"
 
@@ -466,8 +486,8 @@ def main(args: argparse.Namespace) -> int:
     out.write_text(json.dumps(result, indent=1))
     out.with_suffix(".md").write_text(markdown_table(result))
     at_end = "" if result["mean_at_end"] is None else f", at end {100 * result['mean_at_end']:.1f} %"
-    closest = closest_text(result["episodes"])
-    reach = "" if closest is None else f"; closest {closest}"
+    reach = reach_text(result["episodes"])
+    reach = "" if reach is None else f"; {reach}"
     print(f"{args.task}: success once {100 * result['mean']:.1f} ± {100 * result['std']:.1f} %{at_end} "
           f"over seeds {args.seeds} ({args.episodes} episodes each){reach} -> {out}")
     return 0

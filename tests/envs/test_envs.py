@@ -277,6 +277,9 @@ def test_info_reports_each_success_term(lite_env, task, own):
     assert info[own] is False and info["success"] is False
     if task == "place":
         assert info["is_grasped"] and info["tcp_obj_dist"] < 0.05
+        goal = u.goal_xyz + [0, 0, float(u.obj_half[2])]
+        assert info["obj_goal_dist"] == pytest.approx(float(np.linalg.norm(target - goal)), abs=1e-5)
+        assert info["obj_goal_dist"] > 0.15  # held at rest, away from the goal: at_goal is False
     else:
         assert info["tcp_obj_dist"] > 0.5  # the robot starts 1-2 m away
     blind = env.step(np.zeros(13), observe=False)[4]

@@ -12,12 +12,14 @@ from incom import checkpoint as ck
 from incom.cli import main as cli_main
 from incom.curve import eval_points
 from incom.evaluate import (
+    closest_text,
     default_out,
     dropped,
     episode_outcome,
     evaluate,
     info_terms,
     markdown_table,
+    reach_text,
     subtask_of,
 )
 
@@ -57,7 +59,8 @@ def test_pick_outcome_fields():
     out = episode_outcome(infos, "pick", ran_to_length=True)
     assert out == {"closest_tcp_obj_dist": 0.011, "timed_out": True, "ee_rest_at_end": False,
                    "static_at_end": False, "grasped_ever": True, "grasped_at_end": False, "dropped": True,
-                   "lifted_ever": True, "at_goal_at_end": None, "failure": "dropped"}
+                   "lifted_ever": True, "at_goal_at_end": None, "obj_goal_dist_at_end": None,
+                   "failure": "dropped"}
     assert not episode_outcome(infos, "pick", ran_to_length=False)["timed_out"]  # ended early, not by time
     assert json.dumps(out)
 
@@ -76,6 +79,21 @@ def place_step(**kw) -> dict:
 ])
 def test_place_labels(last, expected):
     assert label([place_step(), place_step(**last)], "place") == expected
+
+
+def test_place_reports_the_objects_distance_from_its_goal_at_the_end():
+    """Place's gripper holds the object from the start (tcp-object ~0): the miss is the object's distance from
+    the goal where the episode ended, which closest_text and reach_text then report instead."""
+    infos = [place_step(obj_goal_dist=0.9), place_step(obj_goal_dist=0.1),
+             place_step(obj_goal_dist=0.31, is_grasped=False)]
+    out = episode_outcome(infos, "place", ran_to_length=True)
+    assert out["obj_goal_dist_at_end"] == 0.31 and out["closest_tcp_obj_dist"] == 0.01
+    records = [{"outcome": out}, {"outcome": out | {"obj_goal_dist_at_end": 0.05}}]
+    assert closest_text(records) == "median 18.0 cm (min 5.0)"
+    assert reach_text(records) == "object-goal distance at the end median 18.0 cm (min 5.0)"
+    pick = [{"outcome": {"closest_tcp_obj_dist": 0.02, "obj_goal_dist_at_end": None}}]
+    assert reach_text(pick) == "closest gripper-target distance median 2.0 cm (min 2.0)"
+    assert reach_text([{"outcome": None}]) is None
 
 
 def test_dropped_counts_releases_away_from_goal_and_not_at_a_success():

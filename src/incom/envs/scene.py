@@ -269,7 +269,8 @@ class HabLiteEnv(BaseEnv):
 
     def evaluate(self):
         """Success plus the terms it is made of, per step (``incom.evaluate`` reads them to say why an episode
-        failed): ``tcp_obj_dist`` is tcp to the object centre (pick/place) or the handle (open/close), metres;
+        failed): ``tcp_obj_dist`` is tcp to the object centre (pick/place) or the handle (open/close), metres,
+        and place's ``obj_goal_dist`` the object's centre to its goal resting place (``at_goal``: within it);
         ``is_grasped`` is always the table object's (the observation's privileged flag)."""
         grasped = self.agent.is_grasping(self.obj, max_angle=30)
         qvel = self.agent.robot.get_qvel()
@@ -285,9 +286,10 @@ class HabLiteEnv(BaseEnv):
             ok = bool(grasped[0]) and lifted and ee_rest and static
             terms["lifted"] = lifted
         elif self.subtask == "place":
-            at_goal = bool(np.linalg.norm(obj_p - (self.goal_xyz + [0, 0, self.obj_half[2]])) <= GOAL_THRESH)
+            goal_dist = float(np.linalg.norm(obj_p - (self.goal_xyz + [0, 0, self.obj_half[2]])))
+            at_goal = goal_dist <= GOAL_THRESH
             ok = bool(at_goal and not grasped[0] and ee_rest and static)  # MS-HAB also wants the arm back
-            terms["at_goal"] = at_goal
+            terms |= {"at_goal": at_goal, "obj_goal_dist": goal_dist}
         elif self.subtask == "open":
             ok = frac >= 0.9
             terms["articulation_open"] = ok  # MS-HAB's name for this term
