@@ -11,6 +11,10 @@
   onset-eval  from eval JSONs: per episode the closed-loop arm onset step (and its place in the executed
            chunk) and success, against the demos' onset steps; with --expert also the scripted expert's onset
            and success step on the same env seed (state-only env, seconds per episode)
+  release-eval  place, from eval JSONs: replays each episode's recorded actions on its env seed (state-only
+           env) and reports where the object was let go: step, object-goal offset in the base frame (ahead,
+           left), base-goal distance, height above its rest; with --expert the scripted expert's on the same
+           seed; the replay's end distance beside the one eval recorded checks that the replay is faithful
 
 |arm| is the mean over the 7 arm joints (Fetch arm_0..arm_6, not the gripper, head or torso) of |action| in
 the env's action units (what the h5 demos hold and env.step takes, before the policy's normaliser); the onset
@@ -27,6 +31,7 @@ Commands used (1 thread each; ood and drift in session 5):
       --data runs/demos/close_heldout
   python benchmarks/diagnose.py onset-eval --evals RUN/eval/close_seed1.json --demos runs/demos/close_heldout
   python benchmarks/diagnose.py onset-eval --evals RUN/eval/close_seed1.json --demos runs/demos/close --expert
+  python benchmarks/diagnose.py release-eval --evals RUN/eval/place_seed1.json --expert
 """
 
 from __future__ import annotations
@@ -325,6 +330,106 @@ def _print_lag(eps: list[dict], experts: dict, dims, threshold: float) -> None:
                   f"{len(lags)} episodes)")
 
 
+def release_point(env, actions) -> dict:
+    """Replay ``actions`` on a reset state-only place env: where the object left the gripper (the first
+    step it is not grasped), in the base frame of that step, and the object-goal distance at the end."""
+    u, at = env.unwrapped, None
+    for t, a in enumerate(actions):
+        info = env.step(np.asarray(a, dtype=np.float32))[-1]
+        if at is None and not bool(info["is_grasped"]):
+            at = {"step": t + 1, **_release_geometry(u)}
+    return {"release": at, "end_goal_dist": float(info["obj_goal_dist"])}
+
+
+def _release_geometry(u) -> dict:
+    """Object minus goal in the base frame (x ahead, y left), base-goal distance and the object's height above
+    its resting height on the table, metres."""
+    import sapien
+    base_inv = u.base_pose().inv()
+    obj = u.obj.pose.p[0].cpu().numpy()
+    rel = (base_inv * sapien.Pose(obj)).p - (base_inv * sapien.Pose(u.goal_xyz)).p
+    return {"ahead": float(rel[0]), "left": float(rel[1]),
+            "base_goal": float(np.linalg.norm((base_inv * sapien.Pose(u.goal_xyz)).p[:2])),
+            "height": float(obj[2] - u.goal_xyz[2] - u.obj_half[2])}
+
+
+def _expert_release(env, seed: int, max_steps: int = 200) -> dict:
+    """The scripted expert's release on ``seed``: its actions until success (or ``max_steps``), replayed."""
+    from incom.envs.experts import Expert
+    env.reset(seed=seed)
+    expert, actions = Expert(env.unwrapped), []
+    for _ in range(max_steps):
+        actions.append(expert.act())
+        if bool(env.step(actions[-1])[-1]["success"]):
+            break
+    env.reset(seed=seed)
+    return release_point(env, actions)
+
+
+def _release_text(r: dict) -> str:
+    at = r["release"]
+    if at is None:
+        return "never released"
+    return (f"release step {at['step']:3d}, object-goal ahead {100 * at['ahead']:+5.1f} cm left "
+            f"{100 * at['left']:+5.1f} cm, base-goal {100 * at['base_goal']:4.0f} cm, height "
+            f"{100 * at['height']:4.1f} cm")
+
+
+def release_eval(args) -> None:
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from incom.envs import make_raw
+    env = make_raw("place", render=False)
+    try:
+        for path in args.evals:
+            result = json.loads(Path(path).read_text())
+            if result["task"] != "place":
+                raise ValueError(f"{path}: release-eval reads place evaluations, not {result['task']!r}")
+            print(f"{path}:")
+            rows = [_release_row(env, e, args.expert) for e in tqdm(result["episodes"], desc="replay")]
+            _print_release_summary(rows)
+    finally:
+        env.close()
+
+
+def _release_row(env, e: dict, expert: bool) -> dict:
+    env.reset(seed=e["env_seed"])
+    row = {"policy": release_point(env, e["actions"]), "success": e["success"],
+           "recorded": (e.get("outcome") or {}).get("obj_goal_dist_at_end")}
+    row["expert"] = _expert_release(env, e["env_seed"]) if expert else None
+    rec = "?" if row["recorded"] is None else f"{100 * row['recorded']:.1f}"
+    print(f"  env seed {e['env_seed']}: success {e['success']}; {_release_text(row['policy'])}; end "
+          f"{100 * row['policy']['end_goal_dist']:.1f} cm (eval recorded {rec})")
+    if row["expert"] is not None:
+        print(f"    expert: {_release_text(row['expert'])}")
+    return row
+
+
+def _released(rows: list[dict], who: str, ok: bool | None) -> list[dict]:
+    """The release points of ``who`` (policy or expert) in the rows of policy success ``ok`` (None: all)."""
+    return [r[who]["release"] for r in rows if r[who] and r[who]["release"] and ok in (None, r["success"])]
+
+
+def _print_release_summary(rows: list[dict]) -> None:
+    """Medians over the episodes that released, split by the policy's success, beside the expert's."""
+    for who, ok, label in (("policy", True, "policy successes"), ("policy", False, "policy failures"),
+                           ("expert", None, "expert")):
+        at = _released(rows, who, ok)
+        if not at:
+            print(f"  {label}: none released")
+            continue
+        med = {k: np.median([a[k] for a in at]) * (1 if k == "step" else 100)
+               for k in ("step", "ahead", "left", "base_goal", "height")}
+        print(f"  {label}: {len(at)} released; median step {med['step']:.0f}, object-goal ahead "
+              f"{med['ahead']:+.1f} cm left {med['left']:+.1f} cm, base-goal {med['base_goal']:.0f} cm, "
+              f"height {med['height']:.1f} cm")
+    gap = [abs(r["policy"]["end_goal_dist"] - r["recorded"]) for r in rows if r["recorded"] is not None]
+    if gap:
+        print(f"  replay vs eval end distance: max |difference| {100 * max(gap):.2f} cm")
+
+
 def main() -> None:
     from incom.config import parse_overrides
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -342,6 +447,9 @@ def main() -> None:
     o.add_argument("--expert", action="store_true",
                    help="also run the scripted expert on each episode's env seed (its onset beside "
                         "the policy's)")
+    rel = sub.add_parser("release-eval")
+    rel.add_argument("--evals", nargs="+", required=True)
+    rel.add_argument("--expert", action="store_true", help="also the scripted expert's release on each seed")
     for name in ("teacher", "heldout", "rollouts", "ood", "onset"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)
@@ -364,7 +472,7 @@ def main() -> None:
     args.overrides = parse_overrides(getattr(args, "set", []))
     torch.set_num_threads(1)
     {"replay": replay, "teacher": teacher, "heldout": heldout, "rollouts": rollouts, "ood": ood,
-     "drift": drift, "onset": onset, "onset-eval": onset_eval}[args.cmd](args)
+     "drift": drift, "onset": onset, "onset-eval": onset_eval, "release-eval": release_eval}[args.cmd](args)
 
 
 if __name__ == "__main__":

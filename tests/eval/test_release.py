@@ -1,0 +1,65 @@
+"""benchmarks/diagnose.py release-eval: replaying a place episode's actions finds where the object was let go."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+spec = importlib.util.spec_from_file_location("diagnose",
+                                              Path(__file__).parents[2] / "benchmarks" / "diagnose.py")
+diagnose = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(diagnose)
+
+
+@pytest.fixture(scope="module")
+def env():
+    from incom.envs import make_raw
+    e = make_raw("place", render=False)
+    yield e
+    e.close()
+
+
+def expert_actions(env, seed: int) -> list[np.ndarray]:
+    from incom.envs.experts import Expert
+    env.reset(seed=seed)
+    expert, actions = Expert(env.unwrapped), []
+    while len(actions) < 200:
+        actions.append(expert.act())
+        if bool(env.step(actions[-1])[-1]["success"]):
+            return actions
+    raise AssertionError("the scripted expert did not place")
+
+
+def test_expert_release_is_at_the_goal_on_the_table_and_the_replay_reproduces_its_end(env):
+    actions = expert_actions(env, 7)
+    env.reset(seed=7)
+    r = diagnose.release_point(env, actions)
+    at = r["release"]
+    assert 0 < at["step"] < len(actions)
+    assert np.hypot(at["ahead"], at["left"]) < 0.03 and abs(at["height"]) < 0.02
+    assert 0.5 < at["base_goal"] < 0.75  # the expert drives to 0.62 m from the goal
+    assert r["end_goal_dist"] < 0.05
+    assert diagnose._expert_release(env, 7) == r
+
+
+def test_a_prefix_that_still_holds_the_object_never_releases_and_ends_away_from_the_goal(env):
+    actions = expert_actions(env, 7)
+    env.reset(seed=7)
+    r = diagnose.release_point(env, actions[:20])
+    assert r["release"] is None and r["end_goal_dist"] > 0.1
+
+
+def test_summary_splits_by_success_and_skips_episodes_that_never_released(capsys):
+    at = lambda step: {"release": {"step": step, "ahead": 0.1, "left": -0.02, "base_goal": 0.6, "height": 0.0},
+                       "end_goal_dist": 0.2}
+    rows = [{"policy": at(80), "success": True, "recorded": 0.2, "expert": None},
+            {"policy": at(100), "success": False, "recorded": 0.25, "expert": None},
+            {"policy": {"release": None, "end_goal_dist": 0.3}, "success": False, "recorded": 0.3,
+             "expert": None}]
+    diagnose._print_release_summary(rows)
+    out = capsys.readouterr().out
+    assert "policy successes: 1 released; median step 80, object-goal ahead +10.0 cm left -2.0 cm" in out
+    assert "policy failures: 1 released; median step 100" in out
+    assert "expert: none released" in out
+    assert "max |difference| 5.00 cm" in out
