@@ -1,4 +1,4 @@
-"""benchmarks/diagnose.py release-eval: replaying a place episode's actions finds where the object was let go."""
+"""benchmarks/diagnose.py release-eval: replaying a place episode's actions finds where it let go."""
 
 import importlib.util
 from pathlib import Path
@@ -51,8 +51,8 @@ def test_a_prefix_that_still_holds_the_object_never_releases_and_ends_away_from_
 
 
 def test_summary_splits_by_success_and_skips_episodes_that_never_released(capsys):
-    at = lambda step: {"release": {"step": step, "ahead": 0.1, "left": -0.02, "base_goal": 0.6, "height": 0.0},
-                       "end_goal_dist": 0.2}
+    point = {"ahead": 0.1, "left": -0.02, "base_goal": 0.6, "height": 0.0}
+    at = lambda step: {"release": {"step": step, **point}, "end_goal_dist": 0.2}
     rows = [{"policy": at(80), "success": True, "recorded": 0.2, "expert": None},
             {"policy": at(100), "success": False, "recorded": 0.25, "expert": None},
             {"policy": {"release": None, "end_goal_dist": 0.3}, "success": False, "recorded": 0.3,
