@@ -280,14 +280,19 @@ def expert_onsets(task: str, env_seeds, dims, threshold: float) -> dict[int, dic
     return out
 
 
-def _expert_episode(env, expert_cls, seed: int, dims, threshold: float, max_steps: int = 200) -> dict:
+def _expert_run(env, expert_cls, seed: int, max_steps: int = 200) -> tuple[list, int | None]:
+    """The scripted expert's actions on ``seed`` until its first success (or ``max_steps``), and that step."""
     env.reset(seed=seed)
-    expert, actions, first = expert_cls(env.unwrapped), [], None
+    expert, actions = expert_cls(env.unwrapped), []
     for t in range(max_steps):
         actions.append(expert.act())
         if bool(env.step(actions[-1])[-1]["success"]):
-            first = t + 1
-            break
+            return actions, t + 1
+    return actions, None
+
+
+def _expert_episode(env, expert_cls, seed: int, dims, threshold: float, max_steps: int = 200) -> dict:
+    actions, first = _expert_run(env, expert_cls, seed, max_steps)
     return {"onset": onset_step(np.array(actions), dims, threshold), "success_step": first}
 
 
@@ -333,6 +338,8 @@ def _print_lag(eps: list[dict], experts: dict, dims, threshold: float) -> None:
 def release_point(env, actions) -> dict:
     """Replay ``actions`` on a reset state-only place env: where the object left the gripper (the first
     step it is not grasped), in the base frame of that step, and the object-goal distance at the end."""
+    if len(actions) == 0:
+        raise ValueError("release_point needs the episode's actions; this episode recorded none")
     u, at = env.unwrapped, None
     for t, a in enumerate(actions):
         info = env.step(np.asarray(a, dtype=np.float32))[-1]
@@ -356,12 +363,7 @@ def _release_geometry(u) -> dict:
 def _expert_release(env, seed: int, max_steps: int = 200) -> dict:
     """The scripted expert's release on ``seed``: its actions until success (or ``max_steps``), replayed."""
     from incom.envs.experts import Expert
-    env.reset(seed=seed)
-    expert, actions = Expert(env.unwrapped), []
-    for _ in range(max_steps):
-        actions.append(expert.act())
-        if bool(env.step(actions[-1])[-1]["success"]):
-            break
+    actions, _ = _expert_run(env, Expert, seed, max_steps)
     env.reset(seed=seed)
     return release_point(env, actions)
 

@@ -63,3 +63,13 @@ def test_summary_splits_by_success_and_skips_episodes_that_never_released(capsys
     assert "policy failures: 1 released; median step 100" in out
     assert "expert: none released" in out
     assert "max |difference| 5.00 cm" in out
+
+
+def test_an_episode_without_actions_and_an_eval_of_another_task_are_named_errors(env, tmp_path):
+    env.reset(seed=7)
+    with pytest.raises(ValueError, match="recorded none"):
+        diagnose.release_point(env, [])
+    path = tmp_path / "close_seed1.json"
+    path.write_text('{"task": "close", "episodes": []}')
+    with pytest.raises(ValueError, match="reads place evaluations, not 'close'"):
+        diagnose.release_eval(type("A", (), {"evals": [str(path)], "expert": False})())
