@@ -1,6 +1,7 @@
 """Object coverage of the policy's input on pick/place demos (issue 25): is the object in the points, in c?
 On open/close demos the "object" is the drawer handle (the env's obj_pose_wrt_base there) and every frame
-counts (is_grasped flags only the table object).
+counts (is_grasped flags only the table object). ``--object goal`` counts place's goal (the red disc,
+obs/extra/goal_pos_wrt_base) instead, on the frames before the release.
 
 For every --stride-th frame before the first grasp of each demo, from the object's base-frame pose
 (obs/extra/obj_pose_wrt_base: privileged, read only here, never by a policy): the points of the policy's cloud
@@ -31,17 +32,20 @@ from incom.policies import make_policy
 
 BANDS = ((0.0, 1.0), (1.0, 1.6), (1.6, 99.0))  # object distance from the base (m, xy)
 LEVELS = ("S", "M", "D")
+KEYS = {"object": "obj_pose_wrt_base", "goal": "goal_pos_wrt_base"}
 
 
-def frames_before_grasp(dataset, stride: int) -> tuple[list[int], dict[int, np.ndarray]]:
-    """Flat indices of every ``stride``-th frame before each demo's first grasp; object xyz per episode."""
+def frames_before_grasp(dataset, stride: int, target: str = "object") -> tuple[list[int], dict]:
+    """Flat indices of every ``stride``-th frame before each demo's first grasp (``target="goal"``: before
+    the first release); the target's xyz per episode."""
     index, obj = [], {}
     for e, ep in enumerate(dataset.episodes):
         with h5py.File(dataset.files[ep.file], "r") as f:
             extra = f[ep.key]["obs/extra"]
-            obj[e] = extra["obj_pose_wrt_base"][:, :3]
-            grasped = np.nonzero(extra["is_grasped"][:, 0] > 0.5)[0]
-        end = int(grasped[0]) if grasped.size else ep.length
+            obj[e] = extra[KEYS[target]][:, :3]
+            held = extra["is_grasped"][:, 0] > 0.5
+            stop = np.nonzero(~held if target == "goal" else held)[0]
+        end = int(stop[0]) if stop.size else ep.length
         index += [int(dataset.index.starts[e]) + t for t in range(0, min(end, ep.length), stride)]
     return index, obj
 
@@ -111,13 +115,15 @@ def main() -> None:
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="policy config overrides")
     p.add_argument("--stride", type=int, default=10, help="every n-th frame before the grasp")
     p.add_argument("--radius", type=float, default=0.04, help="a point within this of the centre counts (m)")
+    p.add_argument("--object", choices=tuple(KEYS), default="object",
+                   help="count the object, or place's goal disc (then use --radius 0.05, its radius)")
     p.add_argument("--all-pixels", action="store_true", help="also count every valid depth pixel")
     p.add_argument("--json", help="write the rows here")
     args = p.parse_args()
     torch.manual_seed(0)
     policy = make_policy("incom", args.preset, **parse_overrides(args.set)).eval()
     dataset = make_dataset(args.data, policy.config, sample_cache_mb=0)
-    index, obj = frames_before_grasp(dataset, args.stride)
+    index, obj = frames_before_grasp(dataset, args.stride, args.object)
     rows = summarise(measure(policy, dataset, index, obj, args))
     print(f"points config: {policy.config.points}")
     print(markdown(rows))

@@ -8,6 +8,9 @@ no camera), so an evaluation takes seconds. Arguments after the subcommand go to
   python benchmarks/oracle.py train --data runs/pick/demos --policy mlp --out runs/pick/oracle \
       --steps 2400 --batch-size 16 --lr 3e-4 --warmup 100 --num-workers 0 --threads 1 --seed 1
   python benchmarks/oracle.py eval --run runs/pick/oracle --task pick --episodes 20 --seeds 1 --execute 4
+
+``--key goal_pos_wrt_base`` (before the subcommand) appends place's goal position instead of the object's
+pose.
 """
 
 from __future__ import annotations
@@ -23,15 +26,16 @@ from incom.cli import main as cli_main
 from incom.data.maniskill_h5 import ManiSkillH5Dataset
 from incom.envs.wrapper import IncomEnv
 
+KEYS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3}  # privileged extra -> its width
 KEY = "obj_pose_wrt_base"
 
 
 class OracleDataset(ManiSkillH5Dataset):
-    """Demos whose proprio ends with the object's pose (7: xyz + wxyz) from the same step."""
+    """Demos whose proprio ends with the privileged ``KEY`` (the object's xyz + wxyz) from the same step."""
 
     @property
     def proprio_dim(self) -> int:
-        return super().proprio_dim + 7
+        return super().proprio_dim + KEYS[KEY]
 
     def _stat_parts(self, ep):
         parts = super()._stat_parts(ep)
@@ -52,7 +56,7 @@ class OracleEnv(IncomEnv):
 
     @property
     def proprio_dim(self) -> int:
-        return super().proprio_dim + 7
+        return super().proprio_dim + KEYS[KEY]
 
     def convert(self, raw: dict) -> dict:
         obs = super().convert(raw)
@@ -75,8 +79,14 @@ def make_env(task: str, **_):
 
 
 def main() -> int:
+    global KEY
+    argv = sys.argv[1:]
+    if argv[:1] == ["--key"]:
+        KEY, argv = argv[1], argv[2:]
+        if KEY not in KEYS:
+            raise SystemExit(f"--key must be one of {sorted(KEYS)}, got {KEY!r}")
     incom.data.make_dataset, incom.envs.make = make_dataset, make_env
-    return cli_main(sys.argv[1:])
+    return cli_main(argv)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ from incom.data import make_dataset
 from incom.policies import make_policy, policy_class
 
 ALPHAS = np.logspace(-3, 5, 17)
+TARGET_KEYS = {"object": "obj_pose_wrt_base", "goal": "goal_pos_wrt_base"}  # privileged, probe targets only
 
 
 def build_policies(seed: int, proprio_dim: int, max_tokens: int | None):
@@ -75,14 +76,15 @@ def on_table(base_xyz: np.ndarray, qpos: np.ndarray) -> np.ndarray:
     return np.stack([c * x - s * y + qpos[:, 0], s * x + c * y + qpos[:, 1]], 1)
 
 
-def object_xy(dataset) -> tuple[dict, dict, dict]:
-    """(episode, step) -> object xyz in the base frame, its xy on the table (world frame: what the proprio's
-    base pose cannot tell), and whether it is grasped, from the demo files."""
+def object_xy(dataset, key: str = "obj_pose_wrt_base") -> tuple[dict, dict, dict]:
+    """(episode, step) -> the object's (``key="goal_pos_wrt_base"``: place's goal's) xyz in the base frame,
+    its xy on the table (world frame: what the proprio's base pose cannot tell), and whether the object is
+    grasped, from the demo files."""
     xyz, world, grasped = {}, {}, {}
     for e, ep in enumerate(dataset.episodes):
         with h5py.File(dataset.files[ep.file], "r") as f:
             extra = f[ep.key]["obs/extra"]
-            xyz[e], grasped[e] = extra["obj_pose_wrt_base"][:, :3], extra["is_grasped"][:, 0] > 0.5
+            xyz[e], grasped[e] = extra[key][:, :3], extra["is_grasped"][:, 0] > 0.5
             world[e] = on_table(xyz[e], f[ep.key]["obs/agent/qpos"][:len(xyz[e]), :3])
     return xyz, world, grasped
 
@@ -103,7 +105,7 @@ def collect(args):
     else:
         on, off = build_policies(args.seed, dataset.proprio_dim, args.max_tokens)
         policies = {"off": off, "on": on}
-    xy, world, grasped = object_xy(dataset)
+    xy, world, grasped = object_xy(dataset, TARGET_KEYS[args.object])
     target = xy if args.target == "base" else world
     index = [i for i in range(len(dataset)) if dataset.index.locate(i)[1] % args.stride == 0]
     loader = DataLoader(Subset(dataset, index), batch_size=args.batch_size, num_workers=0)
@@ -175,7 +177,7 @@ def features(a):
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", required=True, help="pick demo folder")
+    p.add_argument("--data", required=True, help="pick (or place, with --object goal) demo folder")
     p.add_argument("--stride", type=int, default=3, help="every k-th frame of each episode")
     p.add_argument("--folds", type=int, default=5)
     p.add_argument("--seed", type=int, default=0, help="policy init seed")
@@ -185,6 +187,8 @@ def main() -> None:
                    help="voxel tokens kept a level (the tiny preset's 32; 'none' = all)")
     p.add_argument("--target", choices=("base", "world"), default="base",
                    help="the object's xy in the base frame, or on the table (world frame)")
+    p.add_argument("--object", choices=tuple(TARGET_KEYS), default="object",
+                   help="probe the object's position, or place's goal (the red disc)")
     p.add_argument("--before-grasp", action="store_true", help="fit and score on the frames before the grasp")
     p.add_argument("--run", help="probe this trained InCoM run's last checkpoint instead (its own config)")
     a = p.parse_args()
