@@ -43,7 +43,7 @@ ROOT = Path(__file__).resolve().parent.parent
 INCOM = [sys.executable, "-m", "incom"]
 PRESET = "tiny"
 DEMO_SEED = 1000  # first demo seed tried; incom eval's env seeds (seed * 100000 + episode) are far from these
-EPISODE_KEYS = ("seed", "episode", "success", "success_at_end", "failure", "outcome")  # what a cell keeps
+EPISODE_KEYS = ("seed", "episode", "success", "success_at_end", "success_step", "failure", "outcome")  # kept
 
 # (table, label) -> (policy, --set overrides); InCoM ablations are config switches of the one model.
 METHODS = {

@@ -36,6 +36,7 @@ def _fake_eval(cmd: list[str]) -> dict:
         once, end = i < SUCCESSES[seed], i < SUCCESSES[seed] - 1
         episodes.append({"seed": ev, "episode": i, "env_seed": ev * 100_000 + i, "success": once,
                          "success_once": once, "success_at_end": end, "actions": [[0.0] * 13] * 3,
+                         "success_step": 40 + i if once else None,
                          "failure": None if end else "lost:not_static" if once else "never_near",
                          "outcome": {"closest_tcp_obj_dist": 0.2, "timed_out": not end}})
     failures = Counter(e["failure"] for e in episodes if e["failure"])
@@ -105,6 +106,7 @@ def test_a_cell_json_holds_its_run(tmp_path, calls):
     assert cell["success_at_end"] == {"successes": 5, "episodes": 20}
     assert cell["failures"] == {"never_near": 14, "lost:not_static": 1}
     assert len(cell["episodes"]) == 20 and set(cell["episodes"][0]) == set(tables.EPISODE_KEYS)  # no actions
+    assert [e["success_step"] for e in cell["episodes"][:7]] == [40, 41, 42, 43, 44, 45, None]
     assert [p.name for p in (tmp_path / "cells").rglob("*") if p.is_file()] == ["incom_s1.json"]  # no .tmp
     assert [p.name for p in (tmp_path / "out").iterdir()] == ["tables.md"]  # run outputs stay under --work
     assert list((tmp_path / "work" / "close").glob("incom_s1_*/run"))
