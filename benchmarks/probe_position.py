@@ -189,24 +189,27 @@ def main() -> None:
                    help="the object's xy in the base frame, or on the table (world frame)")
     p.add_argument("--object", choices=tuple(TARGET_KEYS), default="object",
                    help="probe the object's position, or place's goal (the red disc)")
-    p.add_argument("--before-grasp", action="store_true", help="fit and score on the frames before the grasp")
+    p.add_argument("--before-grasp", action="store_true",
+                   help="fit and score on the frames before the grasp (--object goal: before the release)")
     p.add_argument("--run", help="probe this trained InCoM run's last checkpoint instead (its own config)")
     a = p.parse_args()
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     X, y, groups, grasped, near = features(a)
-    if a.before_grasp:  # fit and score on the object at rest only (its carried positions span far more)
-        X, y, groups, grasped, near = ({k: v[~grasped] for k, v in X.items()}, y[~grasped], groups[~grasped],
-                                       grasped[~grasped], near[~grasped])
+    # Pick's object matters before the grasp, place's goal before the release (while the object is held).
+    early, phrase = (grasped, "before the release") if a.object == "goal" else (~grasped, "before the grasp")
+    if a.before_grasp:  # fit and score on those frames only (the carried object's positions span far more)
+        X, y, groups, early, near = ({k: v[early] for k, v in X.items()}, y[early], groups[early],
+                                     early[early], near[early])
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], check=False, capture_output=True,
                             text=True).stdout
     print(f"commit {commit.strip()}, {len(np.unique(groups))} episodes, {len(y)} frames (stride {a.stride}), "
-          f"{(~grasped).sum()} before the grasp; encode {time.perf_counter() - t0:.0f} s; "
+          f"{early.sum()} {phrase}; encode {time.perf_counter() - t0:.0f} s; "
           f"load avg {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; "
           + (f"trained run {a.run}" if a.run else f"max_tokens {a.max_tokens}"))
     print("frames with a token of c within one voxel of the object, levels S/M/D: "
           + " / ".join(f"{f:.0%}" for f in near.mean(0)))
-    print("| features | dims | R² x | R² y | R² xy | R² xy, frames before the grasp |")
+    print(f"| features | dims | R² x | R² y | R² xy | R² xy, frames {phrase} |")
     print("|---|---|---|---|---|---|")
     # With the proprio beside c: what c adds to what the mlp floor already knows (the base pose tells a lot).
     rows = {n: f for n, f in X.items() if f.shape[1]}
@@ -215,7 +218,7 @@ def main() -> None:
     for name, feats in rows.items():
         pred = out_of_fold(feats, y, groups, a.folds)
         rx, ry = r2(y, pred)
-        pre = r2(y[~grasped], pred[~grasped]).mean()
+        pre = r2(y[early], pred[early]).mean()
         print(f"| {name} | {feats.shape[1]} | {rx:.3f} | {ry:.3f} | {(rx + ry) / 2:.3f} | {pre:.3f} |")
 
 

@@ -105,6 +105,12 @@ class BatchSpec:
         return ("proprio", "action_history", *(k for k, need in flags if need))
 
     @property
+    def needs_cameras(self) -> bool:
+        """Whether any required field comes from the cameras (a proprio-only policy's data skips them)."""
+        return any((self.needs_points, self.needs_point_rgb, self.needs_images, self.needs_depth,
+                    self.needs_camera_geometry))
+
+    @property
     def cloud_points(self) -> int:
         """Points per cloud a data pipeline fuses: ``n_points``, else ``DEFAULT_POINTS``."""
         return DEFAULT_POINTS if self.n_points is None else self.n_points

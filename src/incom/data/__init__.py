@@ -36,7 +36,8 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: boo
     """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5s.
 
     Several LeRobot folders become a ``ConcatDataset`` of one reader each (the reader takes one root).
-    History, horizon, cameras, the point count and point sampling come from ``config.batch_spec()``
+    History, horizon, cameras (none when the spec requires no camera field), the point count and point
+    sampling come from ``config.batch_spec()``
     (``cloud_points``: the policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword
     arguments go to the dataset constructor. ``plans``: each sample also carries the index plan the policy
     asks for (``spec.sample_plan``; made once per sample, kept in the sample cache), so a DataLoader must
@@ -46,7 +47,9 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: boo
     if not paths:
         raise ValueError("make_dataset needs at least one path")
     spec = config.batch_spec()
-    kwargs = {"history": spec.history, "horizon": spec.horizon, "cameras": spec.cameras,
+    # A policy that reads no camera field gets none: decoding and fusing them is most of a sample's cost.
+    cameras = spec.cameras if spec.needs_cameras else ()
+    kwargs = {"history": spec.history, "horizon": spec.horizon, "cameras": cameras,
               "n_points": spec.cloud_points, "sampling": spec.sampling, "seed": getattr(config, "seed", 0),
               **({"sample_plan": spec.sample_plan} if plans else {}), **kwargs}
     lerobot = [p for p in paths if _is_lerobot(p)]

@@ -99,13 +99,16 @@ def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator |
     means identity, i.e. qpos[:3] is the base's world pose (our scenes; ManiSkill's tabletop/ReplicaCAD scenes
     move the root). Returns images (V,3,H,W) uint8, depth (V,H,W) metres, intrinsics (V,3,3), cam_to_base
     (V,4,4), point_cloud / point_rgb / point_mask (N,...) from ``fuse_views`` (``sampling``) and proprio
-    (S,) =
-    concat(qpos, qvel, non-privileged extra values in sorted key order).
+    (S,) = concat(qpos, qvel, non-privileged extra values in sorted key order); ``cameras=()``: proprio only.
     """
     agent = _get(raw, "agent", "")
     qpos = _np(_get(agent, "qpos", "agent/"), 1, "agent/qpos").astype(np.float64)
     qvel = _np(_get(agent, "qvel", "agent/"), 1, "agent/qvel")
     extra = raw.get("extra", {})
+    proprio = np.concatenate([qpos.astype(np.float32), qvel.astype(np.float32).reshape(-1)]
+                             + [a for _, a in flatten_extra(extra)]).astype(np.float32)
+    if not cameras:  # a proprio-only policy's sample
+        return {"proprio": proprio}
     sensor_data, sensor_param = _get(raw, "sensor_data", ""), _get(raw, "sensor_param", "")
     images, depths, Ks, poses = [], [], [], []
     for cam in cameras:
@@ -135,6 +138,5 @@ def convert_obs(raw: dict, *, n_points: int = 1024, generator: torch.Generator |
                      torch.from_numpy(out["cam_to_base"]), n_points, rgb=torch.from_numpy(out["images"]),
                      sampling=sampling, generator=generator)
     out.update({k: v.numpy() for k, v in pts.items()})
-    out["proprio"] = np.concatenate([qpos.astype(np.float32), qvel.astype(np.float32).reshape(-1)]
-                                    + [a for _, a in flatten_extra(extra)]).astype(np.float32)
+    out["proprio"] = proprio
     return out
