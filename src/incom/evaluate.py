@@ -304,8 +304,10 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
     if workers > 1 and policy_dir is None:
         raise ValueError("workers > 1 needs policy_dir")
     spec = policy.config.batch_spec()
-    # The env fuses its points as the policy's datasets did (make_env gets n_points= and sampling=).
-    env_kw = {"n_points": spec.cloud_points if n_points is None else n_points, "sampling": spec.sampling}
+    # The env fuses its points as the policy's datasets did (make_env gets n_points=, sampling= and render=);
+    # a policy that reads no camera field gets a state-only env unless a video is asked for.
+    env_kw = {"n_points": spec.cloud_points if n_points is None else n_points, "sampling": spec.sampling,
+              "render": spec.needs_cameras or video_dir is not None}
     t0 = time.perf_counter()
     opts = {"execute": execute, "max_steps": max_steps, "temporal_ensemble": temporal_ensemble,
             "video_dir": video_dir, "task": task, "stop_at_success": stop_at_success,

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import av
@@ -158,4 +159,17 @@ def test_evaluation_makes_its_env_with_the_policys_sampling(forward_policy):
     make_env = lambda task, **kw: calls.append(kw) or train_fakes.make_env(task, **kw)
     evaluate(policy, "fake_reach", seeds=(0,), episodes=1, make_env=make_env)
     assert calls == [{"n_points": policy.config.batch_spec().cloud_points,
-                      "sampling": policy.config.batch_spec().sampling}]
+                      "sampling": policy.config.batch_spec().sampling, "render": False}]
+
+
+@pytest.mark.parametrize("needs_images, video, render", [(False, False, False), (False, True, True),
+                                                         (True, False, True)])
+def test_only_a_policy_that_reads_a_camera_field_or_a_video_makes_the_env_render(
+        forward_policy, monkeypatch, tmp_path, needs_images, video, render):
+    spec = dataclasses.replace(forward_policy.config.batch_spec(), needs_images=needs_images)
+    monkeypatch.setattr(type(forward_policy.config), "batch_spec", lambda self: spec)
+    calls = []
+    make_env = lambda task, **kw: calls.append(kw["render"]) or train_fakes.make_env(task, **kw)
+    evaluate(forward_policy, "fake_reach", seeds=(0,), episodes=1, make_env=make_env,
+             video_dir=tmp_path if video else None)
+    assert calls == [render]

@@ -159,7 +159,7 @@ class FakeEnv:
         return self._obs(), 0.0, False, False, {"success": success}
 
 
-def make_env(task, seed=0, n_points=64, sampling=None):
+def make_env(task, seed=0, n_points=64, sampling=None, render=True):
     return FakeEnv(task, seed=seed, n_points=n_points)
 
 
@@ -178,7 +178,7 @@ def install(monkeypatch=None) -> None:
     monkeypatch.setattr(incom.envs, "make", make_env, raising=False)
 
 
-def make_env_registering(task, seed=0, n_points=64, sampling=None):
+def make_env_registering(task, seed=0, n_points=64, sampling=None, render=True):
     """``make_env`` for spawned eval workers: registers ``test_mlp`` there first so the policy can load."""
     if "test_mlp" not in _REGISTRY:
         register_policy("test_mlp")(MLPPolicy)
