@@ -2,8 +2,9 @@
 
 A policy trained and evaluated with the object's base-frame pose (obs/extra/obj_pose_wrt_base, privileged:
 every policy's own pipeline drops it) appended to its proprio. If this oracle cannot finish a task, what is
-missing is in the demos or the controller, not in perception. The env is state-only (the `mlp` floor reads
-no camera), so an evaluation takes seconds. Arguments after the subcommand go to `incom train` / `incom eval`.
+missing is in the demos or the controller, not in perception. Any policy can be the oracle (``--policy
+incom``: does InCoM's head use what it is given?); for the `mlp` the env is state-only, so an evaluation
+takes seconds. Arguments after the subcommand go to `incom train` / `incom eval`.
 
   python benchmarks/oracle.py train --data runs/pick/demos --policy mlp --out runs/pick/oracle \
       --steps 2400 --batch-size 16 --lr 3e-4 --warmup 100 --num-workers 0 --threads 1 --seed 1
@@ -66,16 +67,14 @@ class OracleEnv(IncomEnv):
 
 
 def make_dataset(paths, config, **kwargs):
-    spec = config.batch_spec()
-    return OracleDataset(incom.data.find_h5_files(paths), history=spec.history, horizon=spec.horizon,
-                         cameras=spec.cameras, n_points=spec.cloud_points, seed=getattr(config, "seed", 0),
-                         **kwargs)
+    return OracleDataset(incom.data.find_h5_files(paths), **incom.data.dataset_kwargs(config, **kwargs))
 
 
-def make_env(task: str, **_):
+def make_env(task: str, *, n_points: int = 1024, sampling=None, render: bool = True, **_):
+    """The oracle env as ``incom.envs.make`` builds its own: state-only unless the policy reads a camera."""
     from incom.envs import MAX_EPISODE_STEPS, make_raw, resolve_task
-    return OracleEnv(make_raw(resolve_task(task), render=False), render=False,
-                     max_episode_steps=MAX_EPISODE_STEPS)
+    return OracleEnv(make_raw(resolve_task(task), render=render), render=render, n_points=n_points,
+                     sampling=sampling, max_episode_steps=MAX_EPISODE_STEPS)
 
 
 def main() -> int:

@@ -31,6 +31,17 @@ def _is_lerobot(path: Path) -> bool:
     return path.is_dir() and (path / "meta" / "info.json").is_file()
 
 
+def dataset_kwargs(config, *, plans: bool = False, **kwargs) -> dict:
+    """The reader arguments ``make_dataset`` derives from ``config`` (``kwargs`` on top), for readers of
+    other layouts built the same way."""
+    spec = config.batch_spec()
+    # A policy that reads no camera field gets none: decoding and fusing them is most of a sample's cost.
+    cameras = spec.cameras if spec.needs_cameras else ()
+    return {"history": spec.history, "horizon": spec.horizon, "cameras": cameras,
+            "n_points": spec.cloud_points, "sampling": spec.sampling, "seed": getattr(config, "seed", 0),
+            **({"sample_plan": spec.sample_plan} if plans else {}), **kwargs}
+
+
 def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: bool = False,
                  **kwargs) -> Dataset:
     """A dataset for ``config`` (a PolicyConfig): LeRobot v3 folders (``meta/info.json``) or ManiSkill .h5s.
@@ -46,12 +57,7 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: boo
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("make_dataset needs at least one path")
-    spec = config.batch_spec()
-    # A policy that reads no camera field gets none: decoding and fusing them is most of a sample's cost.
-    cameras = spec.cameras if spec.needs_cameras else ()
-    kwargs = {"history": spec.history, "horizon": spec.horizon, "cameras": cameras,
-              "n_points": spec.cloud_points, "sampling": spec.sampling, "seed": getattr(config, "seed", 0),
-              **({"sample_plan": spec.sample_plan} if plans else {}), **kwargs}
+    kwargs = dataset_kwargs(config, plans=plans, **kwargs)
     lerobot = [p for p in paths if _is_lerobot(p)]
     if lerobot and len(lerobot) != len(paths):
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos "
@@ -67,6 +73,7 @@ __all__ = [
     "PRIVILEGED_EXTRA_KEYS",
     "ManiSkillH5Dataset",
     "convert_obs",
+    "dataset_kwargs",
     "find_h5_files",
     "load_stats",
     "make_dataset",
