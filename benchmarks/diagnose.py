@@ -424,9 +424,12 @@ def _print_release_summary(rows: list[dict]) -> None:
             continue
         med = {k: np.median([a[k] for a in at]) * (1 if k == "step" else 100)
                for k in ("step", "ahead", "left", "base_goal", "height")}
+        side = sum(abs(a["left"]) > abs(a["ahead"]) for a in at)  # missed across the heading, not along
         print(f"  {label}: {len(at)} released; median step {med['step']:.0f}, object-goal ahead "
               f"{med['ahead']:+.1f} cm left {med['left']:+.1f} cm, base-goal {med['base_goal']:.0f} cm, "
-              f"height {med['height']:.1f} cm")
+              f"height {med['height']:.1f} cm; |ahead| {100 * np.median([abs(a['ahead']) for a in at]):.1f} "
+              f"cm, |left| {100 * np.median([abs(a['left']) for a in at]):.1f} cm; sideways (|left| > "
+              f"|ahead|) {side}")
     gap = [abs(r["policy"]["end_goal_dist"] - r["recorded"]) for r in rows if r["recorded"] is not None]
     if gap:
         print(f"  replay vs eval end distance: max |difference| {100 * max(gap):.2f} cm")

@@ -52,15 +52,17 @@ def test_a_prefix_that_still_holds_the_object_never_releases_and_ends_away_from_
 
 def test_summary_splits_by_success_and_skips_episodes_that_never_released(capsys):
     point = {"ahead": 0.1, "left": -0.02, "base_goal": 0.6, "height": 0.0}
-    at = lambda step: {"release": {"step": step, **point}, "end_goal_dist": 0.2}
+    at = lambda step, **kw: {"release": {"step": step, **point, **kw}, "end_goal_dist": 0.2}
     rows = [{"policy": at(80), "success": True, "recorded": 0.2, "expert": None},
-            {"policy": at(100), "success": False, "recorded": 0.25, "expert": None},
+            {"policy": at(100, left=-0.2), "success": False, "recorded": 0.25, "expert": None},
             {"policy": {"release": None, "end_goal_dist": 0.3}, "success": False, "recorded": 0.3,
              "expert": None}]
     diagnose._print_release_summary(rows)
     out = capsys.readouterr().out
     assert "policy successes: 1 released; median step 80, object-goal ahead +10.0 cm left -2.0 cm" in out
     assert "policy failures: 1 released; median step 100" in out
+    assert "left -2.0 cm, base-goal 60 cm, height 0.0 cm; |ahead| 10.0 cm, |left| 2.0 cm; sideways" in out
+    assert "(|left| > |ahead|) 0\n" in out and "|left| 20.0 cm; sideways (|left| > |ahead|) 1\n" in out
     assert "expert: none released" in out
     assert "max |difference| 5.00 cm" in out
 
