@@ -81,6 +81,8 @@ def main() -> int:
     global KEY
     argv = sys.argv[1:]
     if argv[:1] == ["--key"]:
+        if len(argv) < 2:
+            raise SystemExit(f"--key needs a value, one of {sorted(KEYS)}")
         KEY, argv = argv[1], argv[2:]
         if KEY not in KEYS:
             raise SystemExit(f"--key must be one of {sorted(KEYS)}, got {KEY!r}")

@@ -36,10 +36,12 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
     np.testing.assert_array_equal(out[plain.proprio_dim:].numpy(), want)
 
 
-def test_oracle_rejects_an_unknown_key(monkeypatch):
+@pytest.mark.parametrize("argv, message", [(["--key", "obj_goal", "train"], "--key must be one of"),
+                                           (["--key"], "--key needs a value")])
+def test_oracle_rejects_an_unknown_or_missing_key(monkeypatch, argv, message):
     oracle = load("oracle")
-    monkeypatch.setattr("sys.argv", ["oracle.py", "--key", "obj_goal", "train"])
-    with pytest.raises(SystemExit, match="--key must be one of"):
+    monkeypatch.setattr("sys.argv", ["oracle.py", *argv])
+    with pytest.raises(SystemExit, match=message):
         oracle.main()
 
 
