@@ -307,3 +307,33 @@ def test_mean_of_draws_is_the_mean_of_single_samples_from_the_same_noise():
     each = single.sample(cond.repeat_interleave(k, 0), mask.repeat_interleave(k, 0), noise=noise)
     torch.testing.assert_close(mean, each.unflatten(0, (B, k)).mean(1), rtol=1e-5, atol=1e-5)
     assert not torch.allclose(mean, each[::k], atol=1e-4)  # a mean, not the first draw
+
+
+class RecordTime(torch.nn.Module):
+    """Returns zeros and keeps the flow times the loss drew."""
+
+    def forward(self, a_t, t, cond, cond_mask):
+        self.t = t
+        return torch.zeros_like(a_t)
+
+
+def test_beta_flow_time_favours_the_noisy_end_and_uniform_is_unchanged():
+    n = 20000
+    g = torch.Generator().manual_seed(0)
+    beta = FlowHead(RecordTime(), FETCH, TP, time="beta").draw_time(n, g, "cpu")
+    uniform = FlowHead(RecordTime(), FETCH, TP).draw_time(n, torch.Generator().manual_seed(0), "cpu")
+    assert torch.equal(uniform, torch.rand(n, generator=torch.Generator().manual_seed(0)))
+    assert 0 <= beta.min() and beta.max() <= 0.999
+    # 1 - t / 0.999 ~ Beta(1.5, 1): mean 0.6, so t's mean is 0.999 * 0.4; P(t < 0.5) = 1 - 0.5^1.5 ~ 0.65.
+    assert abs(beta.mean().item() - 0.3996) < 0.01
+    assert abs((beta < 0.5 * 0.999).float().mean().item() - (1 - 0.5 ** 1.5)) < 0.01
+    net = RecordTime()
+    head = FlowHead(net, FETCH, TP, time="beta")
+    _, _, c, m = inputs()
+    actions = torch.randn(B, TP, 13)
+    head.loss(c, m, actions, generator=torch.Generator().manual_seed(1))
+    g = torch.Generator().manual_seed(1)
+    torch.randn(actions.shape, generator=g)  # the loss draws a0 first, then t
+    assert torch.equal(net.t, head.draw_time(B, g, "cpu"))
+    with pytest.raises(ValueError, match="flow time"):
+        FlowHead(RecordTime(), FETCH, TP, time="logit")

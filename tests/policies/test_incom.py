@@ -297,3 +297,12 @@ def test_forward_runs_under_cpu_bf16_autocast():
         loss, _ = micro()(batch())
     loss.backward()
     assert torch.isfinite(loss)
+
+
+def test_flow_time_reaches_the_head_and_bad_names_are_errors():
+    policy = micro(flow_time="beta")
+    assert policy.head.time == "beta"
+    loss, _ = policy(batch())
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="flow_time"):
+        micro(flow_time="logit")

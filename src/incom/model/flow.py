@@ -10,6 +10,7 @@ from torch import nn
 from incom.layout import ActionLayout
 
 PREDICTIONS = ("velocity", "sample")
+TIMES = ("uniform", "beta")
 
 
 def flow_path(a0: torch.Tensor, a1: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -52,10 +53,14 @@ class FlowHead(nn.Module):
     ``temperature`` scales the sampler's initial noise a0 (1: sample the learned distribution; 0: integrate
     from the prior's mean, a deterministic chunk near the distribution's centre). Training is unaffected.
     ``draws`` (inference): the chunk is the mean of that many samples of one conditioning (k decoder passes).
+    ``time``: how training draws t. ``uniform`` (paper Eq. 6 says no more); ``beta``: pi0's choice, the noise
+    level 1 - t ~ Beta(1.5, 1) scaled to t <= 0.999, so the noisy end, where a chunk's mean is set, is drawn
+    more often (its density at t = 0 is 1.5, at t = 1 zero).
     """
 
     def __init__(self, net: nn.Module, layout: ActionLayout, horizon: int, steps: int = 10,
-                 temperature: float = 1.0, prediction: str = "velocity", samples: int = 1, draws: int = 1):
+                 temperature: float = 1.0, prediction: str = "velocity", samples: int = 1, draws: int = 1,
+                 time: str = "uniform"):
         super().__init__()
         if temperature < 0:
             raise ValueError(f"flow temperature must be >= 0, got {temperature}")
@@ -63,9 +68,11 @@ class FlowHead(nn.Module):
             raise ValueError(f"flow samples and draws per observation must be >= 1, got {samples}, {draws}")
         if prediction not in PREDICTIONS:
             raise ValueError(f"flow prediction must be one of {PREDICTIONS}, got {prediction!r}")
+        if time not in TIMES:
+            raise ValueError(f"flow time must be one of {TIMES}, got {time!r}")
         self.net, self.layout, self.horizon = net, layout, horizon
         self.steps, self.temperature = steps, temperature
-        self.prediction, self.samples, self.draws = prediction, samples, draws
+        self.prediction, self.samples, self.draws, self.time = prediction, samples, draws, time
 
     def loss(self, cond, cond_mask, actions, action_mask=None, generator=None, glob=None):
         k = self.samples
@@ -77,12 +84,17 @@ class FlowHead(nn.Module):
             cond, cond_mask = rep(cond), rep(cond_mask)
         B = actions.shape[0]
         a0 = torch.randn(actions.shape, generator=generator, device=actions.device)
-        t = torch.rand(B, generator=generator, device=actions.device)
+        t = self.draw_time(B, generator, actions.device)
         a_t, u = flow_path(a0, actions, t)
         out = self.net(a_t, t, cond, cond_mask, **kw)
         loss, parts = branch_mse(out, u if self.prediction == "velocity" else actions, self.layout,
                                  action_mask)
         return loss, {"loss/flow_base": parts["base"].detach(), "loss/flow_arm": parts["arm"].detach()}
+
+    def draw_time(self, n: int, generator, device) -> torch.Tensor:
+        u = torch.rand(n, generator=generator, device=device)
+        # Beta(1.5, 1)'s CDF is x^1.5, so x = u^(2/3) is an exact draw that honours the generator.
+        return u if self.time == "uniform" else 0.999 * (1 - u.pow(2 / 3))
 
     @torch.no_grad()
     def sample(self, cond, cond_mask, generator=None, noise=None, glob=None):

@@ -18,7 +18,7 @@ from incom.geometry import PointSampling
 from incom.model.darm import DARM, DARMConfig
 from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
-from incom.model.flow import PREDICTIONS, FlowHead
+from incom.model.flow import PREDICTIONS, TIMES, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
 from incom.model.point_plan import PointPlanner, batch_plan
 from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
@@ -118,6 +118,7 @@ class InComConfig(PolicyConfig):
     flow_draws: int = ranged(1, lo=1)  # inference only: the chunk is the mean of this many flow samples
     # What DCFM outputs: the paper's velocity, or the clean chunk (x-prediction; FlowHead docstring).
     flow_prediction: str = "velocity"
+    flow_time: str = "uniform"  # how training draws flow time t (FlowHead docstring: uniform or pi0's beta)
     lambda_scale: float = ranged(1.0, lo=0)
     lambda_align: float = ranged(0.01, lo=0)
     lambda_ent: float = ranged(0.1, lo=0)
@@ -126,7 +127,8 @@ class InComConfig(PolicyConfig):
         super().__post_init__()
         for name, value, allowed in (("scale_weights", self.scale_weights, SCALE_WEIGHTS),
                                      ("fusion", self.fusion, FUSIONS), ("decoder", self.decoder, DECODERS),
-                                     ("flow_prediction", self.flow_prediction, PREDICTIONS)):
+                                     ("flow_prediction", self.flow_prediction, PREDICTIONS),
+                                     ("flow_time", self.flow_time, TIMES)):
             if value not in allowed:
                 raise ValueError(f"InComConfig.{name} must be one of {allowed}, got {value!r}")
         anchor = self.points.anchor_dims  # checked where it is read: a preset's suits its own proprio only
@@ -215,7 +217,7 @@ class InComPolicy(Policy):
                               stop_gradient=c.stop_gradient, trend_token=c.trend_token,
                               global_cond=c.global_cond, adaln=c.adaln)
             self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature,
-                                 c.flow_prediction, c.flow_samples, c.flow_draws)
+                                 c.flow_prediction, c.flow_samples, c.flow_draws, c.flow_time)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
