@@ -162,7 +162,7 @@ def load_done(cells: list[Cell], a) -> dict[Cell, dict]:
         if not path.exists():
             continue
         saved, cfg = json.loads(path.read_text()), config(cell, a)
-        if saved["config_key"] == config_key(cfg):
+        if same_config(saved, cfg):
             done[cell] = saved
         elif not a.redo:
             stale.append(f"{rel(path)} ({'; '.join(differences(saved['config'], cfg))})")
@@ -172,10 +172,27 @@ def load_done(cells: list[Cell], a) -> dict[Cell, dict]:
     return done
 
 
+def same_config(saved: dict, cfg: dict) -> bool:
+    """The same key, or the same once the model fields added since the cell was made are left out where
+    they hold their declared default: such a field keeps an older config's meaning, as its checkpoint's."""
+    return saved["config_key"] == config_key(cfg) or not differences(saved["config"], cfg)
+
+
 def differences(old: dict, new: dict) -> list[str]:
-    old, new = _flat(old), _flat(new)
+    added = _added_defaults(old, new)
+    old, new = _flat(old), {k: v for k, v in _flat(new).items() if k not in added}
     return [f"{k} {old.get(k)!r}, now {new.get(k)!r}" for k in sorted(old.keys() | new.keys())
             if old.get(k) != new.get(k)]
+
+
+def _added_defaults(old: dict, new: dict) -> set[str]:
+    """Flat keys of ``new``'s model config that ``old`` lacks and that hold the config class's default."""
+    from incom.config import to_dict
+    from incom.policies import policy_class
+    default = _flat({"model": json.loads(json.dumps(to_dict(policy_class(new["policy"]).config_class())))})
+    flat_old = _flat(old)
+    return {k for k, v in _flat(new).items() if k.startswith("model.") and k not in flat_old
+            and k in default and default[k] == v}
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

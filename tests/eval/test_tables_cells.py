@@ -220,3 +220,27 @@ def test_success_plot_will_not_pool_two_configs(tmp_path, calls):
     _main(tmp_path, "--only", "InCoM", "--train-seeds", "2", "--steps", "16")
     with pytest.raises(ValueError, match="InCoM on close: cells .* different configs"):
         viz.success_rows([tmp_path / "cells"])
+
+
+def _drop_model_key(tmp_path, key: str) -> None:
+    """Rewrite the cell as a run made before ``key`` existed would have written it (its key included)."""
+    path = tmp_path / "cells" / "close" / "incom_s1.json"
+    cell = json.loads(path.read_text())
+    del cell["config"]["model"][key]
+    cell["config_key"] = tables.config_key(cell["config"])
+    path.write_text(json.dumps(cell))
+
+
+def test_a_field_added_since_with_its_default_keeps_the_cell(tmp_path, calls, monkeypatch, capsys):
+    _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8")
+    _drop_model_key(tmp_path, "flow_time")  # today's preset leaves flow_time at its default
+    _no_runs(monkeypatch)
+    assert _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8") == 0
+    assert "done with this config" in capsys.readouterr().out
+
+
+def test_a_field_added_since_with_another_value_is_another_config(tmp_path, calls, monkeypatch):
+    _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8")
+    _drop_model_key(tmp_path, "flow_prediction")  # the tiny preset sets it off the class default
+    with pytest.raises(SystemExit, match=r"model\.flow_prediction None, now 'sample'"):
+        _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8", "--render")
