@@ -7,9 +7,10 @@ and ``seeds`` hold it) and "success at end" (true at the last step; ``*_at_end``
 length, as MS-HAB's evaluation ignores terminations; ``stop_at_success`` ends them at the first success
 (faster, success at end then not measured: None). ``stationary_head`` zeroes the head's actions (MS-HAB's
 ``FetchActionWrapper(stationary_head=True)``, which its evaluation configs use): the head stays at its rest
-pose. Episode ``i`` of seed ``s`` resets the env with seed ``s * 100000 + i``; the policy's sampling generator
-uses the same seed. Control ticks between re-plans step the physics without rendering the cameras (nothing
-reads those observations).
+pose. Episode ``i`` of seed ``s`` resets the env with seed ``s * 100000 + i`` (``first_env_seed`` N: with
+N + i, e.g. the demos' own scenes, to tell a policy that memorised its training scenes from one that cannot
+replay them either); the policy's sampling generator uses the same seed. Control ticks between re-plans
+step the physics without rendering the cameras (nothing reads those observations).
 
 Each episode also records what went wrong (``outcome``, ``failure``: :func:`episode_outcome`, from the success
 terms the env reports in every step's ``info``, blind steps included) and the result counts the failure labels
@@ -55,8 +56,8 @@ STAGES = {
 _W: dict = {}  # per-worker-process policy + env, set by _init_worker
 
 
-def env_seed(seed: int, episode: int) -> int:
-    return seed * SEED_STRIDE + episode
+def env_seed(seed: int, episode: int, first: int | None = None) -> int:
+    return seed * SEED_STRIDE + episode if first is None else first + episode
 
 
 def _round(x, nd: int = 4) -> list:
@@ -153,13 +154,14 @@ def failure_label(outcome: dict, subtask: str, *, success_once: bool, success_at
 
 def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps: int | None = None,
                 temporal_ensemble: bool = False, video_dir: Path | None = None, task: str = "task",
-                stop_at_success: bool = False, stationary_head: bool = False) -> dict:
+                stop_at_success: bool = False, stationary_head: bool = False,
+                first_env_seed: int | None = None) -> dict:
     """Roll one episode (``max_steps`` None: the env's length); returns its record (success once / at end, the
     first success step, executed actions, per-step scale weights of the chunk each action came from, and its
     ``outcome`` and ``failure`` label from every step's info: :func:`episode_outcome`)."""
     cfg, spec = policy.config, policy.config.batch_spec()
     max_steps = max_steps or env.max_episode_steps
-    s = env_seed(seed, episode)
+    s = env_seed(seed, episode, first_env_seed)
     obs, info = env.reset(seed=s)
     policy.reset()
     history = ActionHistory(cfg.history, cfg.action_dim)
@@ -290,7 +292,7 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
              max_steps: int | None = None, temporal_ensemble: bool = False, video_dir: Path | None = None,
              n_points: int | None = None, workers: int = 1, make_env=None, policy_dir: Path | None = None,
              overrides: dict | None = None, stop_at_success: bool = False, stationary_head: bool = False,
-             threads: int | None = None) -> dict:
+             threads: int | None = None, first_env_seed: int | None = None) -> dict:
     """Run the protocol; returns the result dict (without ``command``/``run``). ``workers > 1`` needs
     ``policy_dir`` (each process loads its own copy, with ``overrides`` — the ones ``policy`` was loaded with)
     and a picklable ``make_env``."""
@@ -303,6 +305,9 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
         raise ValueError(f"--temporal-ensemble: policy {policy.name!r} has no select_action")
     if workers > 1 and policy_dir is None:
         raise ValueError("workers > 1 needs policy_dir")
+    if first_env_seed is not None and (first_env_seed < 0 or len(seeds) != 1):
+        raise ValueError(f"--first-env-seed {first_env_seed}: needs one --seeds (got {list(seeds)}) and a "
+                         "value >= 0 (every seed would replay the same scenes)")
     spec = policy.config.batch_spec()
     # The env fuses its points as the policy's datasets did (make_env gets n_points=, sampling= and render=);
     # a policy that reads no camera field gets a state-only env unless a video is asked for.
@@ -311,7 +316,7 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
     t0 = time.perf_counter()
     opts = {"execute": execute, "max_steps": max_steps, "temporal_ensemble": temporal_ensemble,
             "video_dir": video_dir, "task": task, "stop_at_success": stop_at_success,
-            "stationary_head": stationary_head}
+            "stationary_head": stationary_head, "first_env_seed": first_env_seed}
     jobs = [(s, i) for s in seeds for i in range(episodes)]
     records = []
     bar = tqdm(total=len(jobs), desc=f"eval {task}", dynamic_ncols=True)
@@ -328,7 +333,8 @@ def evaluate(policy, task: str, *, seeds=(0, 1, 2), episodes: int = 189, execute
             **{f"{k}_at_end": v for k, v in at_end.items()}, "execute": execute,
             "max_steps": opts["max_steps"], "temporal_ensemble": temporal_ensemble, "workers": workers,
             "stop_at_success": stop_at_success, "stationary_head": stationary_head,
-            "overrides": overrides or {}, **failure_counts(records, seeds), "episodes": records,
+            "first_env_seed": first_env_seed, "overrides": overrides or {}, **failure_counts(records, seeds),
+            "episodes": records,
             "wall_s": time.perf_counter() - t0}
 
 
@@ -416,6 +422,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", required=True)
     p.add_argument("--episodes", type=int, default=189, help="episodes per seed")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--first-env-seed", type=int, default=None, metavar="N",
+                   help="episode i resets with env seed N + i instead of SEED * 100000 + i (one --seeds): "
+                        "e.g. the demos' first seed, to roll the scenes the policy trained on")
     p.add_argument("--out", help="result JSON (default RUN/eval/TASK.json, for a checkpoint of a run "
                    "RUN/eval/TASK_step_NNNNNNN.json); the .md table goes next to it")
     p.add_argument("--video", help="write head-camera mp4s here")
@@ -475,7 +484,7 @@ def main(args: argparse.Namespace) -> int:
                       video_dir=Path(args.video) if args.video else None, n_points=args.n_points,
                       workers=args.workers, policy_dir=policy_dir, overrides=overrides,
                       stop_at_success=args.stop_at_success, stationary_head=args.stationary_head,
-                      threads=threads)
+                      threads=threads, first_env_seed=args.first_env_seed)
     result.update(run=str(args.run), policy_dir=str(policy_dir), command=shlex.join(sys.argv))
     if heldout is not None:
         from incom.heldout import heldout_error

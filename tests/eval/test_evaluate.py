@@ -173,3 +173,20 @@ def test_only_a_policy_that_reads_a_camera_field_or_a_video_makes_the_env_render
     evaluate(forward_policy, "fake_reach", seeds=(0,), episodes=1, make_env=make_env,
              video_dir=tmp_path if video else None)
     assert calls == [render]
+
+
+def test_first_env_seed_rolls_those_scenes_and_needs_one_seed(forward_policy, tmp_path):
+    res = evaluate(forward_policy, "fake_reach", seeds=(1,), episodes=2, make_env=train_fakes.make_env,
+                   first_env_seed=1000)
+    assert [e["env_seed"] for e in res["episodes"]] == [1000, 1001] and res["first_env_seed"] == 1000
+    with pytest.raises(ValueError, match="needs one --seeds"):
+        evaluate(forward_policy, "fake_reach", seeds=(0, 1), episodes=1, make_env=train_fakes.make_env,
+                 first_env_seed=1000)
+    forward_policy.save(tmp_path / "policy")
+    two = evaluate(forward_policy, "fake_reach", seeds=(1,), episodes=2, first_env_seed=1000, workers=2,
+                   make_env=train_fakes.make_env_registering, policy_dir=tmp_path / "policy")
+    assert two["episodes"] == res["episodes"]  # the worker processes roll the same scenes
+    out = tmp_path / "r.json"
+    assert cli_main(["eval", "--run", str(tmp_path / "policy"), "--task", "fake_reach", "--episodes", "2",
+                     "--seeds", "0", "--first-env-seed", "7", "--out", str(out)]) == 0
+    assert [e["env_seed"] for e in json.loads(out.read_text())["episodes"]] == [7, 8]
