@@ -182,6 +182,9 @@ def test_first_env_seed_rolls_those_scenes_and_needs_one_seed(forward_policy, tm
     with pytest.raises(ValueError, match="needs one --seeds"):
         evaluate(forward_policy, "fake_reach", seeds=(0, 1), episodes=1, make_env=train_fakes.make_env,
                  first_env_seed=1000)
+    with pytest.raises(ValueError, match="value >= 0"):
+        evaluate(forward_policy, "fake_reach", seeds=(0,), episodes=1, make_env=train_fakes.make_env,
+                 first_env_seed=-1)
     forward_policy.save(tmp_path / "policy")
     two = evaluate(forward_policy, "fake_reach", seeds=(1,), episodes=2, first_env_seed=1000, workers=2,
                    make_env=train_fakes.make_env_registering, policy_dir=tmp_path / "policy")
