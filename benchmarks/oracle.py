@@ -12,23 +12,38 @@ takes seconds. Arguments after the subcommand go to `incom train` / `incom eval`
 
 ``--key goal_pos_wrt_base`` (before the subcommand) appends place's goal position instead of the object's
 pose.
+
+``--aux W`` (before the subcommand) asks instead whether InCoM's perception path *can* carry that position: it
+is not an input but a training-only target of ``incom_aux`` (InCoM + one learnt query attending to its voxel
+tokens alone, the proprio token excluded, read out to the position's xyz), squared error in 10 cm units,
+weighted ``W`` beside the action loss; evaluation runs the plain env. ``score --run RUN --data DEMOS`` then
+says how well that readout finds the position on demos it was not trained on:
+
+  python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 train --data DEMOS --policy incom_aux ...
+  python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 score --run RUN --data HELDOUT
 """
 
 from __future__ import annotations
 
+import argparse
 import sys
 
 import numpy as np
 import torch
+from torch import nn
 
 import incom.data
 import incom.envs
 from incom.cli import main as cli_main
 from incom.data.maniskill_h5 import ManiSkillH5Dataset
 from incom.envs.wrapper import IncomEnv
+from incom.policies.base import register_policy
+from incom.policies.incom import InComPolicy
 
 KEYS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3}  # privileged extra -> its width
 KEY = "obj_pose_wrt_base"
+AUX_WEIGHT: float | None = None  # --aux: the value is a training target of incom_aux, not an input
+AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
 
 
 class OracleDataset(ManiSkillH5Dataset):
@@ -36,20 +51,70 @@ class OracleDataset(ManiSkillH5Dataset):
 
     @property
     def proprio_dim(self) -> int:
-        return super().proprio_dim + KEYS[KEY]
+        return super().proprio_dim + (0 if AUX_WEIGHT is not None else KEYS[KEY])
 
     def _stat_parts(self, ep):
         parts = super()._stat_parts(ep)
-        parts[f"obs/extra/{KEY}"] = self._file(ep.file)[ep.key][f"obs/extra/{KEY}"][:len(parts["actions"])]
+        if AUX_WEIGHT is None:
+            value = self._file(ep.file)[ep.key][f"obs/extra/{KEY}"]
+            parts[f"obs/extra/{KEY}"] = value[:len(parts["actions"])]
         return parts
 
     def _load(self, index: int):
+        """With ``--aux`` the value's xyz is ``aux_target`` (metres, base frame), the proprio unchanged."""
         out = super()._load(index)
         e, t = self.index.locate(index)
         ep = self.episodes[e]
         pose = torch.as_tensor(self._file(ep.file)[ep.key][f"obs/extra/{KEY}"][t], dtype=torch.float32)
+        if AUX_WEIGHT is not None:
+            return {**out, "aux_target": pose[:3]}
         out["proprio"] = torch.cat((out["proprio"], pose))
         return out
+
+
+@register_policy("incom_aux")
+class AuxInComPolicy(InComPolicy):
+    """InCoM + a readout of ``aux_target`` from its voxel tokens only (the extra tokens after them excluded,
+    so the proprio cannot answer), trained with the action loss; the readout starts at the first batch's
+    mean so that the loss is about the spread, not the offset."""
+
+    def __init__(self, config):
+        super().__init__(config)
+        D = config.dim
+        self.aux_query = nn.Parameter(torch.randn(1, 1, D) * 0.02)
+        self.aux_attn = nn.MultiheadAttention(D, config.decoder_heads, batch_first=True)
+        self.aux_out = nn.Linear(D, 3)
+        self.register_buffer("aux_centre", torch.full((3,), float("nan")))
+
+    def encode(self, batch, norm, with_losses: bool = True) -> dict:
+        enc = super().encode(batch, norm, with_losses)
+        c = self.config
+        extra = 1 + c.intent_token + (c.history if c.history_tokens else 0)
+        tokens, mask = enc["cond"][:, :-extra], enc["cond_mask"][:, :-extra]
+        out, _ = self.aux_attn(self.aux_query.expand(len(tokens), -1, -1), tokens, tokens,
+                               key_padding_mask=~mask)
+        return {**enc, "aux": self.aux_out(out[:, 0]) * AUX_UNIT}
+
+    def aux_prediction(self, batch) -> torch.Tensor:
+        """(B, 3) the readout's position (metres, base frame) for an observation batch."""
+        batch = self.prepare_batch(batch)
+        return self.encode(batch, self._normalized(batch), with_losses=False)["aux"] + self.aux_centre
+
+    def forward(self, batch, generator=None):
+        if torch.isnan(self.aux_centre).any():
+            self.aux_centre.copy_(batch["aux_target"].float().mean(0))
+        captured = {}
+        encode = self.encode
+        self.encode = lambda *a, **k: captured.setdefault("enc", encode(*a, **k))
+        try:
+            total, logs = super().forward(batch, generator)
+        finally:
+            del self.encode
+        err = (captured["enc"]["aux"] + self.aux_centre - batch["aux_target"].to(self.aux_centre)) / AUX_UNIT
+        aux = err.pow(2).mean()
+        total = total + AUX_WEIGHT * aux
+        logs["loss/aux"], logs["loss/total"] = aux.detach(), total.detach()
+        return total, logs
 
 
 class OracleEnv(IncomEnv):
@@ -77,8 +142,55 @@ def make_env(task: str, *, n_points: int = 1024, sampling=None, render: bool = T
                      sampling=sampling, max_episode_steps=MAX_EPISODE_STEPS)
 
 
+def to_base(world_xy: np.ndarray, qpos: np.ndarray) -> np.ndarray:
+    """``probe_position.on_table``'s inverse: world xy -> the base frame of Fetch's base pose (x, y, yaw)."""
+    c, s = np.cos(qpos[:, 2]), np.sin(qpos[:, 2])
+    dx, dy = world_xy[:, 0] - qpos[:, 0], world_xy[:, 1] - qpos[:, 1]
+    return np.stack([c * dx + s * dy, -s * dx + c * dy], 1)
+
+
+def score(argv: list[str]) -> int:
+    """Print the aux readout's error on ``--data``'s frames while the position matters (pick: before the
+    grasp; place: before the release) beside what a blind policy can know at best: the scenes' mean place on
+    the table, put in the base frame through the base pose in the proprio (the scored scenes' own mean, so a
+    bound the blind cannot beat)."""
+    from probe_position import object_xy, on_table, r2, trained_policy
+    from torch.utils.data import DataLoader, Subset
+    p = argparse.ArgumentParser(prog="oracle.py score")
+    p.add_argument("--run", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--stride", type=int, default=5)
+    a = p.parse_args(argv)
+    policy = trained_policy(a.run)
+    ds = make_dataset([a.data], policy.config)
+    xyz, _, grasped = object_xy(ds, KEY)
+    held = KEY == "goal_pos_wrt_base"  # place: the goal matters while held; pick: before the grasp
+    frames = [(i, *ds.index.locate(i)) for i in range(len(ds))]
+    index = [i for i, e, t in frames if t % a.stride == 0 and grasped[e][t] == held]
+    pred, rows, qpos = [], [], []
+    with torch.no_grad():
+        for batch in DataLoader(Subset(ds, index), batch_size=32):
+            pred.append(policy.aux_prediction(batch)[:, :2].numpy())
+            rows += list(zip(batch["episode_index"].tolist(), batch["step"].tolist()))
+            qpos.append(batch["proprio"][:, :3].numpy())  # Fetch's proprio starts with qpos: base x, y, yaw
+    pred, qpos = np.concatenate(pred).astype(np.float64), np.concatenate(qpos).astype(np.float64)
+    y = np.stack([xyz[e][t][:2] for e, t in rows]).astype(np.float64)
+    world = on_table(y, qpos)
+    blind = to_base(np.broadcast_to(world.mean(0), world.shape), qpos)
+    print(f"{a.run} on {a.data}: {len({e for e, _ in rows})} episodes, {len(y)} frames, {KEY}; on the "
+          f"table it spreads {world.std(0)[0] * 100:.1f} / {world.std(0)[1] * 100:.1f} cm (x / y std)")
+    print("| readout | R² x, base frame | R² y | R² on the table (world xy) | xy error, median cm | 90th % |")
+    print("|---|---|---|---|---|---|")
+    for name, guess in (("aux head (voxel tokens)", pred), ("blind: the mean place on the table", blind)):
+        err = np.linalg.norm(guess - y, axis=1) * 100
+        rx, ry = r2(y, guess)
+        print(f"| {name} | {rx:.3f} | {ry:.3f} | {r2(world, on_table(guess, qpos)).mean():.3f} "
+              f"| {np.median(err):.1f} | {np.percentile(err, 90):.1f} |")
+    return 0
+
+
 def main() -> int:
-    global KEY
+    global KEY, AUX_WEIGHT
     argv = sys.argv[1:]
     if argv[:1] == ["--key"]:
         if len(argv) < 2:
@@ -86,7 +198,18 @@ def main() -> int:
         KEY, argv = argv[1], argv[2:]
         if KEY not in KEYS:
             raise SystemExit(f"--key must be one of {sorted(KEYS)}, got {KEY!r}")
-    incom.data.make_dataset, incom.envs.make = make_dataset, make_env
+    if argv[:1] == ["--aux"]:
+        try:
+            AUX_WEIGHT, argv = float(argv[1]), argv[2:]
+        except (IndexError, ValueError):
+            raise SystemExit("--aux needs a loss weight (a number)") from None
+    if argv[:1] == ["score"] and AUX_WEIGHT is None:
+        raise SystemExit("score reads an incom_aux run's readout: give --aux W before it")
+    incom.data.make_dataset = make_dataset
+    if AUX_WEIGHT is None:
+        incom.envs.make = make_env
+    if argv[:1] == ["score"]:
+        return score(argv[1:])
     return cli_main(argv)
 
 

@@ -1,5 +1,6 @@
 """benchmarks' privileged diagnostics on demo files: the oracle's proprio, coverage's frames, per target."""
 
+import functools
 import importlib.util
 from pathlib import Path
 
@@ -13,6 +14,7 @@ from incom.data.maniskill_h5 import ManiSkillH5Dataset
 BENCH = Path(__file__).parents[2] / "benchmarks"
 
 
+@functools.cache  # once per process: oracle.py registers a policy, which a second copy could not
 def load(name: str):
     spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
@@ -68,3 +70,68 @@ def test_coverage_frames_stop_at_the_grasp_for_the_object_and_at_the_release_for
     assert [ds.index.locate(i)[1] for i in index] == frames
     with h5py.File(ds.files[0]) as f:
         np.testing.assert_array_equal(centre[0], f[f"traj_0/obs/extra/{coverage.KEYS[target]}"][:, :3])
+
+
+def test_oracle_aux_keeps_the_proprio_and_carries_the_position_as_a_target(demo_h5, monkeypatch):
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "KEY", "goal_pos_wrt_base")
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", 1.0)
+    plain = ManiSkillH5Dataset([demo_h5], n_points=16)
+    ds = oracle.OracleDataset([demo_h5], n_points=16)
+    assert ds.proprio_dim == plain.proprio_dim
+    i = len(ds) - 1
+    e, t = ds.index.locate(i)
+    with h5py.File(demo_h5) as f:
+        want = f[ds.episodes[e].key]["obs/extra/goal_pos_wrt_base"][t]
+    assert torch.equal(ds[i]["proprio"], plain[i]["proprio"])
+    np.testing.assert_array_equal(ds[i]["aux_target"].numpy(), want[:3])
+
+
+def aux_policy():
+    from incom.policies import make_policy
+    torch.manual_seed(0)
+    policy = make_policy("incom_aux", "tiny", decoder="dense").train()
+    A, S = policy.config.action_dim, policy.config.proprio_dim
+    policy.set_normalization({"action_low": [-0.5] * A, "action_high": [1.0] * A,
+                              "proprio_mean": [0.1] * S, "proprio_std": [0.7] * S})
+    return policy
+
+
+def test_aux_loss_is_the_readout_error_added_to_the_action_loss_and_trains_only_the_perception(monkeypatch):
+    from incom.testing import random_batch
+    oracle = load("oracle")
+    b = random_batch(2, S=37, N=300, img=56, seed=1)
+    b["aux_target"] = torch.tensor([[0.6, 0.1, 0.62], [0.9, -0.2, 0.62]])
+    policy = aux_policy()
+    losses, grads = {}, {}
+    for weight in (0.0, 2.0):  # the same policy and draws: what changes is the aux term alone
+        monkeypatch.setattr(oracle, "AUX_WEIGHT", weight)
+        policy.zero_grad()
+        torch.manual_seed(5)
+        losses[weight], logs = policy(b, torch.Generator().manual_seed(3))
+        losses[weight].backward()
+        grads[weight] = {n: p.grad.clone() for n, p in policy.named_parameters() if p.grad is not None}
+    np.testing.assert_allclose(policy.aux_centre.numpy(), b["aux_target"].mean(0).numpy(), rtol=1e-6)
+    assert logs["loss/aux"] > 0
+    torch.testing.assert_close(losses[2.0] - losses[0.0], 2.0 * logs["loss/aux"])
+    extra = {n: grads[2.0][n] - grads[0.0].get(n, 0) for n in grads[2.0]}
+    assert extra["points.stem.0.weight"].abs().sum() > 0  # the aux term reaches the sparse encoder
+    torch.testing.assert_close(extra["proprio_in.weight"], torch.zeros_like(extra["proprio_in.weight"]))
+    pred = policy.eval().aux_prediction({k: v for k, v in b.items() if k not in ("actions", "aux_target")})
+    assert pred.shape == (2, 3) and torch.isfinite(pred).all()
+
+
+def test_to_base_inverts_on_table():
+    oracle, probe = load("oracle"), load("probe_position")
+    rng = np.random.default_rng(0)
+    xy, qpos = rng.normal(size=(5, 2)), rng.normal(size=(5, 3))
+    np.testing.assert_allclose(oracle.to_base(probe.on_table(xy, qpos), qpos), xy, atol=1e-12)
+
+
+def test_oracle_score_needs_aux(monkeypatch):
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "KEY", oracle.KEY)  # main() sets the globals; restored after the test
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
+    monkeypatch.setattr("sys.argv", ["oracle.py", "--key", "goal_pos_wrt_base", "score", "--run", "x"])
+    with pytest.raises(SystemExit, match="give --aux W"):
+        oracle.main()
