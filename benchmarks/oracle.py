@@ -16,8 +16,10 @@ pose.
 ``--aux W`` (before the subcommand) asks instead whether InCoM's perception path *can* carry that position: it
 is not an input but a training-only target of ``incom_aux`` (InCoM + one learnt query attending to its voxel
 tokens alone, the proprio token excluded, read out to the position's xyz), squared error in 10 cm units,
-weighted ``W`` beside the action loss; evaluation runs the plain env. ``score --run RUN --data DEMOS`` then
-says how well that readout finds the position on demos it was not trained on:
+weighted ``W`` beside the action loss; evaluation runs the plain env. ``--aux-feed W`` also hands the head
+that readout (detached: only the aux loss trains it) as a token of c and in its global vector: does the head
+use the position when perception gives it in one place? ``score --run RUN --data DEMOS`` says how well the
+readout finds the position on demos it was not trained on:
 
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 train --data DEMOS --policy incom_aux ...
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 score --run RUN --data HELDOUT
@@ -44,6 +46,7 @@ KEYS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3}  # privileged extra -> i
 KEY = "obj_pose_wrt_base"
 AUX_WEIGHT: float | None = None  # --aux: the value is a training target of incom_aux, not an input
 AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
+AUX_FEED = False  # --aux-feed: the head also reads the readout
 
 
 class OracleDataset(ManiSkillH5Dataset):
@@ -84,6 +87,7 @@ class AuxInComPolicy(InComPolicy):
         self.aux_query = nn.Parameter(torch.randn(1, 1, D) * 0.02)
         self.aux_attn = nn.MultiheadAttention(D, config.decoder_heads, batch_first=True)
         self.aux_out = nn.Linear(D, 3)
+        self.aux_in = nn.Linear(3, D) if AUX_FEED else None
         self.register_buffer("aux_centre", torch.full((3,), float("nan")))
 
     def encode(self, batch, norm, with_losses: bool = True) -> dict:
@@ -93,7 +97,14 @@ class AuxInComPolicy(InComPolicy):
         tokens, mask = enc["cond"][:, :-extra], enc["cond_mask"][:, :-extra]
         out, _ = self.aux_attn(self.aux_query.expand(len(tokens), -1, -1), tokens, tokens,
                                key_padding_mask=~mask)
-        return {**enc, "aux": self.aux_out(out[:, 0]) * AUX_UNIT}
+        aux = self.aux_out(out[:, 0]) * AUX_UNIT
+        if self.aux_in is None:
+            return {**enc, "aux": aux}
+        fed = self.aux_in(aux.detach() / AUX_UNIT)  # in 10 cm units from the centre, as the loss sees it
+        cond = torch.cat((enc["cond"], fed[:, None]), 1)
+        cond_mask = torch.cat((enc["cond_mask"], enc["cond_mask"][:, :1]), 1)
+        glob = fed if enc["glob"] is None else enc["glob"] + fed
+        return {**enc, "aux": aux, "cond": cond, "cond_mask": cond_mask, "glob": glob}
 
     def aux_prediction(self, batch) -> torch.Tensor:
         """(B, 3) the readout's position (metres, base frame) for an observation batch."""
@@ -181,16 +192,24 @@ def score(argv: list[str]) -> int:
           f"table it spreads {world.std(0)[0] * 100:.1f} / {world.std(0)[1] * 100:.1f} cm (x / y std)")
     print("| readout | R² x, base frame | R² y | R² on the table (world xy) | xy error, median cm | 90th % |")
     print("|---|---|---|---|---|---|")
+    errors = {}
     for name, guess in (("aux head (voxel tokens)", pred), ("blind: the mean place on the table", blind)):
-        err = np.linalg.norm(guess - y, axis=1) * 100
+        errors[name] = err = np.linalg.norm(guess - y, axis=1) * 100
         rx, ry = r2(y, guess)
         print(f"| {name} | {rx:.3f} | {ry:.3f} | {r2(world, on_table(guess, qpos)).mean():.3f} "
               f"| {np.median(err):.1f} | {np.percentile(err, 90):.1f} |")
+    far = np.linalg.norm(y, axis=1)
+    print("\n| distance from the base | frames | " + " | ".join(f"{n}: median cm" for n in errors) + " |")
+    print("|---|---|" + "---|" * len(errors))
+    for lo, hi in ((0.0, 1.0), (1.0, 1.6), (1.6, 99.0)):
+        band = (far >= lo) & (far < hi)
+        cells = " | ".join(f"{np.median(e[band]):.1f}" if band.any() else "" for e in errors.values())
+        print(f"| {lo:g}-{hi:g} m | {band.sum()} | {cells} |")
     return 0
 
 
 def main() -> int:
-    global KEY, AUX_WEIGHT
+    global KEY, AUX_WEIGHT, AUX_FEED
     argv = sys.argv[1:]
     if argv[:1] == ["--key"]:
         if len(argv) < 2:
@@ -198,11 +217,12 @@ def main() -> int:
         KEY, argv = argv[1], argv[2:]
         if KEY not in KEYS:
             raise SystemExit(f"--key must be one of {sorted(KEYS)}, got {KEY!r}")
-    if argv[:1] == ["--aux"]:
+    if argv[:1] in (["--aux"], ["--aux-feed"]):
+        AUX_FEED = argv[0] == "--aux-feed"
         try:
             AUX_WEIGHT, argv = float(argv[1]), argv[2:]
         except (IndexError, ValueError):
-            raise SystemExit("--aux needs a loss weight (a number)") from None
+            raise SystemExit(f"{argv[0]} needs a loss weight (a number)") from None
     if argv[:1] == ["score"] and AUX_WEIGHT is None:
         raise SystemExit("score reads an incom_aux run's readout: give --aux W before it")
     incom.data.make_dataset = make_dataset

@@ -121,6 +121,20 @@ def test_aux_loss_is_the_readout_error_added_to_the_action_loss_and_trains_only_
     assert pred.shape == (2, 3) and torch.isfinite(pred).all()
 
 
+def test_aux_feed_hands_the_head_the_readout_without_training_it_by_the_action_loss(monkeypatch):
+    from incom.testing import random_batch
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", 0.0)
+    monkeypatch.setattr(oracle, "AUX_FEED", True)
+    b = random_batch(2, S=37, N=300, img=56, seed=1)
+    b["aux_target"] = torch.tensor([[0.6, 0.1, 0.62], [0.9, -0.2, 0.62]])
+    policy = aux_policy()
+    loss, _ = policy(b, torch.Generator().manual_seed(3))
+    loss.backward()
+    assert policy.aux_in.weight.grad.abs().sum() > 0  # the head reads it
+    assert policy.aux_out.weight.grad is None or not policy.aux_out.weight.grad.any()  # detached
+
+
 def test_to_base_inverts_on_table():
     oracle, probe = load("oracle"), load("probe_position")
     rng = np.random.default_rng(0)
