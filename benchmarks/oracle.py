@@ -17,9 +17,11 @@ pose.
 is not an input but a training-only target of ``incom_aux`` (InCoM + one learnt query attending to its voxel
 tokens alone, the proprio token excluded, read out to the position's xyz), squared error in 10 cm units,
 weighted ``W`` beside the action loss; evaluation runs the plain env. ``--aux-feed W`` also hands the head
-that readout (detached: only the aux loss trains it) as a token of c and in its global vector: does the head
-use the position when perception gives it in one place? ``score --run RUN --data DEMOS`` says how well the
-readout finds the position on demos it was not trained on:
+that readout (detached: only the aux loss trains it; with W = 0 the head's loss alone does, a label-free
+keypoint) as a token of c and in its global vector: does the head use the position when perception gives it
+in one place? ``--aux-points`` after either: the readout is a soft keypoint over the cloud's points
+(``AuxInComPolicy``). ``score --run RUN --data DEMOS`` says how well the readout finds the position on demos
+it was not trained on:
 
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 train --data DEMOS --policy incom_aux ...
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 score --run RUN --data HELDOUT
@@ -47,6 +49,7 @@ KEY = "obj_pose_wrt_base"
 AUX_WEIGHT: float | None = None  # --aux: the value is a training target of incom_aux, not an input
 AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
 AUX_FEED = False  # --aux-feed: the head also reads the readout
+AUX_POINTS = False  # --aux-points: the readout is a soft keypoint over the cloud's points instead
 
 
 class OracleDataset(ManiSkillH5Dataset):
@@ -79,28 +82,44 @@ class OracleDataset(ManiSkillH5Dataset):
 class AuxInComPolicy(InComPolicy):
     """InCoM + a readout of ``aux_target`` from its voxel tokens only (the extra tokens after them excluded,
     so the proprio cannot answer), trained with the action loss; the readout starts at the first batch's
-    mean so that the loss is about the spread, not the offset."""
+    mean so that the loss is about the spread, not the offset. ``AUX_POINTS``: the readout is instead a soft
+    keypoint, the softmax-weighted mean of the cloud's points under a per-point MLP of (rgb, xyz): every
+    point takes part (no token cap), and the answer is a place in metres by construction."""
 
     def __init__(self, config):
         super().__init__(config)
         D = config.dim
-        self.aux_query = nn.Parameter(torch.randn(1, 1, D) * 0.02)
-        self.aux_attn = nn.MultiheadAttention(D, config.decoder_heads, batch_first=True)
-        self.aux_out = nn.Linear(D, 3)
+        if AUX_POINTS:
+            self.aux_point_mlp = nn.Sequential(nn.Linear(6, 64), nn.GELU(), nn.Linear(64, 64), nn.GELU(),
+                                               nn.Linear(64, 1))
+        else:
+            self.aux_query = nn.Parameter(torch.randn(1, 1, D) * 0.02)
+            self.aux_attn = nn.MultiheadAttention(D, config.decoder_heads, batch_first=True)
+            self.aux_out = nn.Linear(D, 3)
         self.aux_in = nn.Linear(3, D) if AUX_FEED else None
         self.register_buffer("aux_centre", torch.full((3,), float("nan")))
 
-    def encode(self, batch, norm, with_losses: bool = True) -> dict:
-        enc = super().encode(batch, norm, with_losses)
+    def _readout(self, batch, enc) -> torch.Tensor:
+        """(B, 3) the readout's offset from ``aux_centre`` (metres)."""
+        if AUX_POINTS:
+            xyz, mask = batch["point_cloud"].float(), batch["point_mask"]
+            logits = self.aux_point_mlp(torch.cat((batch["point_rgb"].float(), xyz), -1))[..., 0]
+            w = logits.masked_fill(~mask, float("-inf")).softmax(-1)
+            return (w[..., None] * xyz).sum(1) - self.aux_centre
         c = self.config
         extra = 1 + c.intent_token + (c.history if c.history_tokens else 0)
         tokens, mask = enc["cond"][:, :-extra], enc["cond_mask"][:, :-extra]
         out, _ = self.aux_attn(self.aux_query.expand(len(tokens), -1, -1), tokens, tokens,
                                key_padding_mask=~mask)
-        aux = self.aux_out(out[:, 0]) * AUX_UNIT
+        return self.aux_out(out[:, 0]) * AUX_UNIT
+
+    def encode(self, batch, norm, with_losses: bool = True) -> dict:
+        enc = super().encode(batch, norm, with_losses)
+        aux = self._readout(batch, enc)
         if self.aux_in is None:
             return {**enc, "aux": aux}
-        fed = self.aux_in(aux.detach() / AUX_UNIT)  # in 10 cm units from the centre, as the loss sees it
+        # In 10 cm units from the centre, as the loss sees it; weight 0: the head's loss alone trains it.
+        fed = self.aux_in((aux if AUX_WEIGHT == 0 else aux.detach()) / AUX_UNIT)
         cond = torch.cat((enc["cond"], fed[:, None]), 1)
         cond_mask = torch.cat((enc["cond_mask"], enc["cond_mask"][:, :1]), 1)
         glob = fed if enc["glob"] is None else enc["glob"] + fed
@@ -209,7 +228,7 @@ def score(argv: list[str]) -> int:
 
 
 def main() -> int:
-    global KEY, AUX_WEIGHT, AUX_FEED
+    global KEY, AUX_WEIGHT, AUX_FEED, AUX_POINTS
     argv = sys.argv[1:]
     if argv[:1] == ["--key"]:
         if len(argv) < 2:
@@ -223,6 +242,8 @@ def main() -> int:
             AUX_WEIGHT, argv = float(argv[1]), argv[2:]
         except (IndexError, ValueError):
             raise SystemExit(f"{argv[0]} needs a loss weight (a number)") from None
+        if argv[:1] == ["--aux-points"]:
+            AUX_POINTS, argv = True, argv[1:]
     if argv[:1] == ["score"] and AUX_WEIGHT is None:
         raise SystemExit("score reads an incom_aux run's readout: give --aux W before it")
     incom.data.make_dataset = make_dataset

@@ -124,7 +124,7 @@ def test_aux_loss_is_the_readout_error_added_to_the_action_loss_and_trains_only_
 def test_aux_feed_hands_the_head_the_readout_without_training_it_by_the_action_loss(monkeypatch):
     from incom.testing import random_batch
     oracle = load("oracle")
-    monkeypatch.setattr(oracle, "AUX_WEIGHT", 0.0)
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", 1e-30)  # > 0: detached; the aux term's own gradient ~ 0
     monkeypatch.setattr(oracle, "AUX_FEED", True)
     b = random_batch(2, S=37, N=300, img=56, seed=1)
     b["aux_target"] = torch.tensor([[0.6, 0.1, 0.62], [0.9, -0.2, 0.62]])
@@ -132,7 +132,25 @@ def test_aux_feed_hands_the_head_the_readout_without_training_it_by_the_action_l
     loss, _ = policy(b, torch.Generator().manual_seed(3))
     loss.backward()
     assert policy.aux_in.weight.grad.abs().sum() > 0  # the head reads it
-    assert policy.aux_out.weight.grad is None or not policy.aux_out.weight.grad.any()  # detached
+    assert policy.aux_out.weight.grad.abs().max() < 1e-20  # but its loss does not train the readout
+
+
+def test_aux_points_readout_is_a_place_among_the_valid_points(monkeypatch):
+    from incom.testing import random_batch
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", 0.0)
+    monkeypatch.setattr(oracle, "AUX_FEED", True)
+    monkeypatch.setattr(oracle, "AUX_POINTS", True)
+    b = random_batch(2, S=37, N=300, img=56, seed=1)
+    b["aux_target"] = torch.tensor([[0.6, 0.1, 0.62], [0.9, -0.2, 0.62]])
+    policy = aux_policy()
+    loss, _ = policy(b, torch.Generator().manual_seed(3))
+    loss.backward()  # label-free (weight 0): the head's loss trains the keypoint
+    assert policy.aux_point_mlp[0].weight.grad.abs().sum() > 0
+    obs = {k: v for k, v in b.items() if k not in ("actions", "aux_target")}
+    obs["point_mask"] = torch.zeros_like(obs["point_mask"])
+    obs["point_mask"][:, 7] = True  # one valid point: the keypoint is that point
+    torch.testing.assert_close(policy.eval().aux_prediction(obs), obs["point_cloud"][:, 7].float())
 
 
 def test_to_base_inverts_on_table():
