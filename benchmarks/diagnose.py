@@ -400,7 +400,8 @@ def release_eval(args) -> None:
 
 def _release_row(env, e: dict, expert: bool) -> dict:
     env.reset(seed=e["env_seed"])
-    row = {"policy": release_point(env, e["actions"]), "success": e["success"],
+    goal = [float(v) for v in np.asarray(env.unwrapped.goal_xyz, dtype=float)[:2]]
+    row = {"policy": release_point(env, e["actions"]), "success": e["success"], "goal_world": goal,
            "recorded": (e.get("outcome") or {}).get("obj_goal_dist_at_end")}
     row["expert"] = _expert_release(env, e["env_seed"]) if expert else None
     rec = "?" if row["recorded"] is None else f"{100 * row['recorded']:.1f}"
@@ -414,6 +415,20 @@ def _release_row(env, e: dict, expert: bool) -> dict:
 def _released(rows: list[dict], who: str, ok: bool | None) -> list[dict]:
     """The release points of ``who`` (policy or expert) in the rows of policy success ``ok`` (None: all)."""
     return [r[who]["release"] for r in rows if r[who] and r[who]["release"] and ok in (None, r["success"])]
+
+
+GOAL_RADIUS = 0.15  # m: incom.envs.scene.GOAL_THRESH (a test keeps them equal; that module loads sapien)
+
+
+def off_centre(rows: list[dict]) -> list[dict]:
+    """The rows whose goal lies beyond ``GOAL_RADIUS`` of the rows' mean goal on the table: the scenes that
+    only a policy which finds the disc can place (rows without ``goal_world`` are skipped)."""
+    rows = [r for r in rows if r.get("goal_world") is not None]
+    if not rows:
+        return []
+    goals = np.array([r["goal_world"] for r in rows])
+    far = np.linalg.norm(goals - goals.mean(0), axis=1) > GOAL_RADIUS
+    return [r for r, f in zip(rows, far) if f]
 
 
 def goal_following(released: list[dict]) -> tuple[float, float] | None:
@@ -448,6 +463,11 @@ def _print_release_summary(rows: list[dict]) -> None:
         print(f"  release follows the goal across episodes (slope of the release's place on the table on the "
               f"goal's; 1 = where the disc is, 0 = one place whatever the disc): x {follows[0]:.2f}, "
               f"y {follows[1]:.2f}")
+    far = off_centre(rows)
+    if far:
+        print(f"  scenes whose goal lies over {100 * GOAL_RADIUS:.0f} cm from these scenes' mean goal (a "
+              f"blind release at one place misses them): {sum(r['success'] for r in far)} of {len(far)} "
+              "succeeded")
     gap = [abs(r["policy"]["end_goal_dist"] - r["recorded"]) for r in rows if r["recorded"] is not None]
     if gap:
         print(f"  replay vs eval end distance: max |difference| {100 * max(gap):.2f} cm")

@@ -77,6 +77,15 @@ def test_goal_following_is_one_for_a_policy_that_finds_the_disc_and_zero_for_one
     assert diagnose.goal_following(sees[:2]) is None
 
 
+def test_off_centre_rows_are_the_goals_beyond_the_success_radius_of_the_mean_goal():
+    from incom.envs.scene import GOAL_THRESH
+    assert diagnose.GOAL_RADIUS == GOAL_THRESH
+    rows = [{"goal_world": [0.0, y], "success": ok} for y, ok in ((0.0, True), (0.02, True), (-0.02, False),
+                                                                   (0.3, True), (-0.3, False))]
+    assert [r["goal_world"][1] for r in diagnose.off_centre(rows)] == [0.3, -0.3]
+    assert diagnose.off_centre([{"goal_world": None}]) == []
+
+
 def test_an_episode_without_actions_and_an_eval_of_another_task_are_named_errors(env, tmp_path):
     env.reset(seed=7)
     with pytest.raises(ValueError, match="recorded none"):
