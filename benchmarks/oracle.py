@@ -212,7 +212,8 @@ def score(argv: list[str]) -> int:
     print("| readout | R² x, base frame | R² y | R² on the table (world xy) | xy error, median cm | 90th % |")
     print("|---|---|---|---|---|---|")
     errors = {}
-    for name, guess in (("aux head (voxel tokens)", pred), ("blind: the mean place on the table", blind)):
+    readout = "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)"
+    for name, guess in ((readout, pred), ("blind: the mean place on the table", blind)):
         errors[name] = err = np.linalg.norm(guess - y, axis=1) * 100
         rx, ry = r2(y, guess)
         print(f"| {name} | {rx:.3f} | {ry:.3f} | {r2(world, on_table(guess, qpos)).mean():.3f} "
