@@ -358,8 +358,7 @@ def _release_geometry(u) -> dict:
     return {"ahead": float(rel[0]), "left": float(rel[1]),
             "base_goal": float(np.linalg.norm((base_inv * sapien.Pose(u.goal_xyz)).p[:2])),
             "height": float(obj[2] - u.goal_xyz[2] - u.obj_half[2]),
-            "obj_world": [float(v) for v in obj[:2]],
-            "goal_world": [float(v) for v in np.asarray(u.goal_xyz, dtype=float)[:2]]}
+            "obj_world": [float(v) for v in obj[:2]]}
 
 
 def _expert_release(env, seed: int, max_steps: int = 200) -> dict:
@@ -431,13 +430,15 @@ def off_centre(rows: list[dict]) -> list[dict]:
     return [r for r, f in zip(rows, far) if f]
 
 
-def goal_following(released: list[dict]) -> tuple[float, float] | None:
-    """Least-squares slope, per world axis, of the release point on the goal across episodes: a blind
-    policy lets go at one place on the table whatever the disc's (~0), one that sees follows the disc (~1).
-    None with fewer than 3 releases."""
-    if len(released) < 3:
+def goal_following(rows: list[dict]) -> tuple[float, float] | None:
+    """Least-squares slope, per world axis, of the policy's release point on the row's goal across episodes:
+    a blind policy lets go at one place on the table whatever the disc's (~0), one that sees follows the
+    disc (~1). None with fewer than 3 releases."""
+    rows = [r for r in rows if r["policy"]["release"] and r.get("goal_world") is not None]
+    if len(rows) < 3:
         return None
-    obj, goal = (np.array([r[k] for r in released]) for k in ("obj_world", "goal_world"))
+    obj = np.array([r["policy"]["release"]["obj_world"] for r in rows])
+    goal = np.array([r["goal_world"] for r in rows])
     g = goal - goal.mean(0)
     return tuple(float((g[:, i] @ (obj[:, i] - obj[:, i].mean())) / (g[:, i] @ g[:, i])) for i in range(2))
 
@@ -458,7 +459,7 @@ def _print_release_summary(rows: list[dict]) -> None:
               f"height {med['height']:.1f} cm; |ahead| {100 * np.median([abs(a['ahead']) for a in at]):.1f} "
               f"cm, |left| {100 * np.median([abs(a['left']) for a in at]):.1f} cm; sideways (|left| > "
               f"|ahead|) {side}")
-    follows = goal_following(_released(rows, "policy", None))
+    follows = goal_following(rows)
     if follows is not None:
         print(f"  release follows the goal across episodes (slope of the release's place on the table on the "
               f"goal's; 1 = where the disc is, 0 = one place whatever the disc): x {follows[0]:.2f}, "

@@ -243,6 +243,8 @@ def main() -> int:
             AUX_WEIGHT, argv = float(argv[1]), argv[2:]
         except (IndexError, ValueError):
             raise SystemExit(f"{argv[0]} needs a loss weight (a number)") from None
+        if not 0 <= AUX_WEIGHT < float("inf"):
+            raise SystemExit(f"the aux loss weight must be finite and >= 0, got {AUX_WEIGHT}")
         if argv[:1] == ["--aux-points"]:
             AUX_POINTS, argv = True, argv[1:]
     if argv[:1] == ["score"] and AUX_WEIGHT is None:

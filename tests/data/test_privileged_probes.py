@@ -39,9 +39,15 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
 
 
 @pytest.mark.parametrize("argv, message", [(["--key", "obj_goal", "train"], "--key must be one of"),
-                                           (["--key"], "--key needs a value")])
-def test_oracle_rejects_an_unknown_or_missing_key(monkeypatch, argv, message):
+                                           (["--key"], "--key needs a value"),
+                                           (["--aux"], "--aux needs a loss weight"),
+                                           (["--aux-feed", "one", "train"], "--aux-feed needs a loss weight"),
+                                           (["--aux", "-1", "train"], "finite and >= 0, got -1.0"),
+                                           (["--aux", "nan", "train"], "finite and >= 0, got nan")])
+def test_oracle_rejects_an_unknown_or_missing_key_or_aux_weight(monkeypatch, argv, message):
     oracle = load("oracle")
+    for name in ("KEY", "AUX_WEIGHT", "AUX_FEED", "AUX_POINTS"):  # main() sets them; restored after
+        monkeypatch.setattr(oracle, name, getattr(oracle, name))
     monkeypatch.setattr("sys.argv", ["oracle.py", *argv])
     with pytest.raises(SystemExit, match=message):
         oracle.main()

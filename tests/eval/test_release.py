@@ -39,7 +39,7 @@ def test_expert_release_is_at_the_goal_on_the_table_and_the_replay_reproduces_it
     assert 0 < at["step"] < len(actions)
     assert np.hypot(at["ahead"], at["left"]) < 0.03 and abs(at["height"]) < 0.02
     assert 0.5 < at["base_goal"] < 0.75  # the expert drives to 0.62 m from the goal
-    np.testing.assert_allclose(at["obj_world"], at["goal_world"], atol=0.03)
+    np.testing.assert_allclose(at["obj_world"], np.asarray(env.unwrapped.goal_xyz)[:2], atol=0.03)
     assert r["end_goal_dist"] < 0.05
     assert diagnose._expert_release(env, 7) == r
 
@@ -70,11 +70,13 @@ def test_summary_splits_by_success_and_skips_episodes_that_never_released(capsys
 
 def test_goal_following_is_one_for_a_policy_that_finds_the_disc_and_zero_for_one_place():
     goals = [[0.0, -0.1], [-0.1, 0.2], [-0.05, 0.0], [-0.12, 0.1]]
-    sees = [{"goal_world": g, "obj_world": [g[0] + 0.02, g[1] - 0.01]} for g in goals]
-    blind = [{"goal_world": g, "obj_world": [-0.06, 0.03]} for g in goals]
+    row = lambda g, obj: {"goal_world": g, "policy": {"release": {"obj_world": obj}}}
+    sees = [row(g, [g[0] + 0.02, g[1] - 0.01]) for g in goals]
+    blind = [row(g, [-0.06, 0.03]) for g in goals]
     np.testing.assert_allclose(diagnose.goal_following(sees), (1.0, 1.0))
     np.testing.assert_allclose(diagnose.goal_following(blind), (0.0, 0.0), atol=1e-12)
-    assert diagnose.goal_following(sees[:2]) is None
+    never = {"goal_world": goals[0], "policy": {"release": None}}  # never let go: not a release point
+    assert diagnose.goal_following(sees[:2] + [never]) is None
 
 
 def test_off_centre_rows_are_the_goals_beyond_the_success_radius_of_the_mean_goal():
