@@ -383,18 +383,22 @@ def release_eval(args) -> None:
 
     from tqdm import tqdm
 
-    from incom.envs import make_raw
-    env = make_raw("place", render=False)
+    from incom.envs import SUBTASKS, make_raw
+    envs = {}  # one simulator per place task among the evaluations
     try:
         for path in args.evals:
             result = json.loads(Path(path).read_text())
-            if result["task"] != "place":
+            if SUBTASKS.get(result["task"]) != "place":
                 raise ValueError(f"{path}: release-eval reads place evaluations, not {result['task']!r}")
+            if result["task"] not in envs:
+                envs[result["task"]] = make_raw(result["task"], render=False)
             print(f"{path}:")
-            rows = [_release_row(env, e, args.expert) for e in tqdm(result["episodes"], desc="replay")]
+            rows = [_release_row(envs[result["task"]], e, args.expert)
+                    for e in tqdm(result["episodes"], desc="replay")]
             _print_release_summary(rows)
     finally:
-        env.close()
+        for env in envs.values():
+            env.close()
 
 
 def _release_row(env, e: dict, expert: bool) -> dict:

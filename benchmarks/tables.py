@@ -11,7 +11,7 @@ running nothing. Runs go ``--jobs`` at a time with ``--threads`` torch threads e
 runs beat one 2-thread run); their checkpoints stay under ``--work``, where a killed training run resumes.
 Tables 3 and 4 (InCoM ablations) cover ``--ablation-tasks`` and are read against the full InCoM's Table 1
 cells on those tasks, which they run too. Demos: ``--hold`` steps past the first success, by default the quick
-start's (30 for pick and place, which need it: ``benchmarks/results/pick.md``; 0 else).
+start's (30 for pick, place and place_wide, which need it: ``benchmarks/results/pick.md``; 0 else).
 """
 
 from __future__ import annotations
@@ -480,9 +480,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell")
     p.add_argument("--execute", type=int, default=4, help="actions run per chunk before re-planning")
     p.add_argument("--demos", type=int, default=30, help="demos per task (seeds from 1000)")
-    p.add_argument("--hold", nargs="+", default=["0", "pick=30", "place=30"], metavar="[TASK=]STEPS",
-                   help="incom collect --hold: expert steps recorded past the first success (the quick "
-                        "start's: 30 for pick and place, 0 else)")
+    p.add_argument("--hold", nargs="+", default=["0", "pick=30", "place=30", "place_wide=30"],
+                   metavar="[TASK=]STEPS", help="incom collect --hold: expert steps recorded past the first "
+                   "success (the quick start's: 30 for pick, place and place_wide, 0 else)")
     p.add_argument("--steps", type=int, default=2400)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4)

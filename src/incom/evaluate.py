@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from incom.envs import GYM_IDS
+from incom.envs import GYM_IDS, SUBTASKS
 from incom.history import ActionHistory
 from incom.observation import observation_to_batch
 from incom.threads import add_threads_argument, set_threads
@@ -65,9 +65,11 @@ def _round(x, nd: int = 4) -> list:
 
 
 def subtask_of(task: str) -> str:
-    """"pick", "HabLitePick-v0", "mshab:set_table/pick@val" -> "pick"; any other name is returned as it is."""
+    """"pick", "HabLitePick-v0", "mshab:set_table/pick@val" -> "pick", "place_wide" -> "place"; any other name is
+    returned as it is."""
     by_id = {v: k for k, v in GYM_IDS.items()}
-    return by_id.get(task) or task.removeprefix("mshab:").partition("@")[0].rpartition("/")[2]
+    lite = task if task in GYM_IDS else by_id.get(task)
+    return SUBTASKS[lite] if lite else task.removeprefix("mshab:").partition("@")[0].rpartition("/")[2]
 
 
 def info_terms(info: dict) -> dict:

@@ -18,7 +18,7 @@ import sys
 import time
 from pathlib import Path
 
-HOLD = {"pick": 30, "place": 30}  # MS-HAB's pick/place success wants the arm at rest and the robot static
+HOLD = {"pick": 30, "place": 30, "place_wide": 30}  # MS-HAB's pick/place success wants the arm at rest and the robot static
 SAMPLE_CACHE_MB = 3000  # every sample of 50 demos (~0.26 MB each): later epochs skip decoding and fusion
 
 
@@ -28,7 +28,9 @@ def cli(argv: list[str]) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--task", default="close", choices=["pick", "place", "open", "close"])
+    from incom.envs import TASKS
+
+    p.add_argument("--task", default="close", choices=TASKS)
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--steps", type=int, default=2400, help="training steps")
     p.add_argument("--hold", type=int, default=None,

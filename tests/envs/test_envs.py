@@ -121,7 +121,7 @@ def test_no_privileged_observations(lite_env):
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", [*TASKS, "place_wide"])
 def test_expert_succeeds(lite_env, task):
     success, steps = rollout(lite_env(task, render=False).env, seed=0)
     assert success and steps < 200
@@ -284,3 +284,27 @@ def test_info_reports_each_success_term(lite_env, task, own):
         assert info["tcp_obj_dist"] > 0.5  # the robot starts 1-2 m away
     blind = env.step(np.zeros(13), observe=False)[4]
     assert set(info) - {"reconfigure"} <= set(blind)
+
+
+def _goal_and_start(env, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    env.reset(seed=seed)
+    return env.unwrapped.goal_xyz[:2].copy(), env.unwrapped.base_pose().p[:2].copy()
+
+
+@pytest.mark.sim
+def test_place_wide_spreads_the_goal_and_hides_it_from_the_start(lite_env):
+    """place_wide: the disc is spread across the table and the base's start says nothing of where it is (place's
+    start is drawn around the object, next to its goal); the shown disc and place's success terms are place's."""
+    from incom.envs.scene import GOAL_THRESH, WIDE_GOAL_X, WIDE_GOAL_Y, WIDE_TARGET_XY
+    wide, place = lite_env("place_wide", render=False).env, lite_env("place", render=False).env
+    goals, starts = map(np.array, zip(*(_goal_and_start(wide, s) for s in range(24))))
+    place_goals = np.array([_goal_and_start(place, s)[0] for s in range(12)])
+    assert goals[:, 1].std() > 1.5 * place_goals[:, 1].std()
+    assert (goals[:, 0] >= WIDE_GOAL_X[0]).all() and (goals[:, 0] <= WIDE_GOAL_X[1]).all()
+    assert (np.abs(goals[:, 1]) <= WIDE_GOAL_Y).all()
+    assert np.allclose(np.linalg.norm(starts - WIDE_TARGET_XY, axis=1).clip(1.0, 2.0),
+                       np.linalg.norm(starts - WIDE_TARGET_XY, axis=1), atol=0.02)
+    # a blind release at the goals' mean misses many scenes (place: 3 of 20)
+    assert (np.linalg.norm(goals - goals.mean(0), axis=1) > GOAL_THRESH).mean() > 0.3
+    info = wide.unwrapped.evaluate()
+    assert {"at_goal", "obj_goal_dist"} <= set(info) and not bool(info["success"])

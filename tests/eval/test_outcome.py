@@ -142,8 +142,9 @@ def test_info_terms_keeps_scalars_of_the_success_terms_only():
     info = {"success": torch.tensor([True]), "tcp_obj_dist": torch.tensor([0.25]), "elapsed_steps": 3,
             "is_static": torch.tensor([False])}
     assert info_terms(info) == {"success": True, "tcp_obj_dist": 0.25, "is_static": False}
-    assert [subtask_of(t) for t in ("pick", "HabLiteClose-v0", "mshab:set_table/open@val", "fake_reach")] == \
-        ["pick", "close", "open", "fake_reach"]
+    assert [subtask_of(t) for t in ("pick", "HabLiteClose-v0", "mshab:set_table/open@val", "fake_reach",
+                                    "place_wide", "HabLitePlaceWide-v0")] == \
+        ["pick", "close", "open", "fake_reach", "place", "place"]
 
 
 class TermsEnv(train_fakes.FakeEnv):

@@ -9,9 +9,11 @@ from __future__ import annotations
 
 import logging
 
-TASKS = ("pick", "place", "open", "close")
+TASKS = ("pick", "place", "open", "close", "place_wide")
 GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0",
-           "close": "HabLiteClose-v0"}
+           "close": "HabLiteClose-v0", "place_wide": "HabLitePlaceWide-v0"}
+# The MS-HAB subtask whose success terms a task reports; place_wide is place with the goal spread over the table.
+SUBTASKS = {**{t: t for t in TASKS[:4]}, "place_wide": "place"}
 MAX_EPISODE_STEPS = 200
 # The scripted experts' behaviour version (incom.envs.experts): demos of another version are other data, so
 # incom collect will not resume their folder and benchmarks/tables.py's cells key on it. 2: open/close reach

@@ -215,7 +215,9 @@ def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--task", required=True, choices=["pick", "place", "open", "close"])
+    from incom.envs import TASKS
+
+    parser.add_argument("--task", required=True, choices=TASKS)
     parser.add_argument("--episodes", type=int, required=True, help="number of demos to keep")
     parser.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")
     # incom eval uses env seeds s*100000 + episode (0.. for seed 0): demos from 1000 stay out of those scenes.

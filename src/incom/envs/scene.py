@@ -35,6 +35,8 @@ ARM_QIDX = np.array([5, 7, 8, 9, 10, 11, 12])
 BODY_QIDX = np.array([4, 6, 3])  # head_pan, head_tilt, torso (action order 8:11)
 EE_REST_THRESH = 0.05  # MS-HAB's ee_rest_thresh
 GOAL_THRESH = 0.15  # MS-HAB's place goal distance
+# place_wide: the goal's range on the table (x near half, y across), the base's start is drawn around this point
+WIDE_GOAL_X, WIDE_GOAL_Y, WIDE_TARGET_XY = (-0.2, 0.05), 0.35, (-0.075, 0.0)
 
 
 def rest_qpos(gripper: float = 0.04) -> np.ndarray:
@@ -56,6 +58,7 @@ class HabLiteEnv(BaseEnv):
     SUPPORTED_ROBOTS = ("fetch",)
     agent: Fetch
     subtask = "pick"
+    spread_goal = False  # place_wide: goal anywhere on the table's near half, base started from its centre
 
     def __init__(self, *args, robot_uids="fetch", **kwargs):
         # Objects get a new size and colour every episode, so a rebuild each time (cheap: primitives only).
@@ -203,6 +206,11 @@ class HabLiteEnv(BaseEnv):
             [rng.uniform(0.1, 0.2), side * rng.uniform(0.25, 0.35), TABLE_Z + 0.045],
             yaw_quat(rng.uniform(-1, 1))))
         goal_xy = np.array([rng.uniform(-0.15, 0.0), obj_xy[1] + side * rng.uniform(0.12, 0.22)])
+        if self.spread_goal:
+            goal_xy = np.array([rng.uniform(*WIDE_GOAL_X), rng.uniform(-WIDE_GOAL_Y, WIDE_GOAL_Y)])
+            self.distractor.set_pose(Pose.create_from_pq(  # the far half, on the goal's other side
+                [rng.uniform(0.12, 0.22), -np.sign(goal_xy[1]) * rng.uniform(0.2, 0.35), TABLE_Z + 0.045],
+                yaw_quat(rng.uniform(-1, 1))))
         self.goal_xyz = np.array([*goal_xy, TABLE_Z + 0.0025])
         shown = self.subtask == "place"
         self.goal_marker.set_pose(Pose.create_from_pq(self.goal_xyz if shown else [0, 0, -1.0], [1, 0, 0, 0]))
@@ -235,6 +243,8 @@ class HabLiteEnv(BaseEnv):
 
     def target_xy(self) -> np.ndarray:
         """Where the task happens: the object (pick/place) or the drawer handle (open/close), world xy."""
+        if self.spread_goal:
+            return np.array(WIDE_TARGET_XY)
         if self.subtask in ("open", "close"):
             return self.handle_pose().p[:2]
         return self.obj.pose.p[0, :2].cpu().numpy()
@@ -329,6 +339,16 @@ class HabLitePlaceEnv(HabLiteEnv):
     (MS-HAB PlaceSubtaskTrain)."""
 
     subtask = "place"
+
+
+@register_env("HabLitePlaceWide-v0", max_episode_steps=200)
+class HabLitePlaceWideEnv(HabLitePlaceEnv):
+    """Place with the goal disc drawn anywhere on the table's near half (x in ``WIDE_GOAL_X``, y within
+    ``WIDE_GOAL_Y``) and the base started around a fixed point instead of the object: neither the base's start
+    nor the object in hand tells where the goal is, so only a policy that sees the disc places it in every scene
+    (a blind release at the goals' mean lands within 0.15 m of it in about half). Not an MS-HAB subtask."""
+
+    spread_goal = True
 
 
 @register_env("HabLiteOpen-v0", max_episode_steps=200)
