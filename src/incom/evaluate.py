@@ -65,8 +65,8 @@ def _round(x, nd: int = 4) -> list:
 
 
 def subtask_of(task: str) -> str:
-    """"pick", "HabLitePick-v0", "mshab:set_table/pick@val" -> "pick", "place_wide" -> "place"; any other name is
-    returned as it is."""
+    """"pick", "HabLitePick-v0", "mshab:set_table/pick@val" -> "pick", "place_wide" -> "place"; any other name
+    is returned as it is."""
     by_id = {v: k for k, v in GYM_IDS.items()}
     lite = task if task in GYM_IDS else by_id.get(task)
     return SUBTASKS[lite] if lite else task.removeprefix("mshab:").partition("@")[0].rpartition("/")[2]

@@ -18,7 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-HOLD = {"pick": 30, "place": 30, "place_wide": 30}  # MS-HAB's pick/place success wants the arm at rest and the robot static
+from incom.envs import TASKS
+
+HOLD = {"pick": 30, "place": 30, "place_wide": 30}  # MS-HAB's pick/place success: arm at rest, robot static
 SAMPLE_CACHE_MB = 3000  # every sample of 50 demos (~0.26 MB each): later epochs skip decoding and fusion
 
 
@@ -28,8 +30,6 @@ def cli(argv: list[str]) -> int:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from incom.envs import TASKS
-
     p.add_argument("--task", default="close", choices=TASKS)
     p.add_argument("--demos", type=int, default=30)
     p.add_argument("--steps", type=int, default=2400, help="training steps")

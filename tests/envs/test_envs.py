@@ -293,8 +293,8 @@ def _goal_and_start(env, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.sim
 def test_place_wide_spreads_the_goal_and_hides_it_from_the_start(lite_env):
-    """place_wide: the disc is spread across the table and the base's start says nothing of where it is (place's
-    start is drawn around the object, next to its goal); the shown disc and place's success terms are place's."""
+    """place_wide: the disc is spread across the table and the base's start says nothing of where it is
+    (place's start is drawn around the object, next to its goal); the success terms are place's."""
     from incom.envs.scene import GOAL_THRESH, WIDE_GOAL_X, WIDE_GOAL_Y, WIDE_TARGET_XY
     wide, place = lite_env("place_wide", render=False).env, lite_env("place", render=False).env
     goals, starts = map(np.array, zip(*(_goal_and_start(wide, s) for s in range(24))))

@@ -12,7 +12,7 @@ import logging
 TASKS = ("pick", "place", "open", "close", "place_wide")
 GYM_IDS = {"pick": "HabLitePick-v0", "place": "HabLitePlace-v0", "open": "HabLiteOpen-v0",
            "close": "HabLiteClose-v0", "place_wide": "HabLitePlaceWide-v0"}
-# The MS-HAB subtask whose success terms a task reports; place_wide is place with the goal spread over the table.
+# The MS-HAB subtask whose success terms a task reports (place_wide: place, the goal spread over the table).
 SUBTASKS = {**{t: t for t in TASKS[:4]}, "place_wide": "place"}
 MAX_EPISODE_STEPS = 200
 # The scripted experts' behaviour version (incom.envs.experts): demos of another version are other data, so

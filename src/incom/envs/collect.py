@@ -22,6 +22,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from incom.envs import TASKS
 from incom.envs.perturb import BaseBursts
 
 PROGRESS = ".collect_progress.json"
@@ -215,8 +216,6 @@ def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int
 
 
 def add_arguments(parser) -> None:
-    from incom.envs import TASKS
-
     parser.add_argument("--task", required=True, choices=TASKS)
     parser.add_argument("--episodes", type=int, required=True, help="number of demos to keep")
     parser.add_argument("--out", required=True, help="output folder (rerun with the same folder to resume)")

@@ -35,7 +35,7 @@ ARM_QIDX = np.array([5, 7, 8, 9, 10, 11, 12])
 BODY_QIDX = np.array([4, 6, 3])  # head_pan, head_tilt, torso (action order 8:11)
 EE_REST_THRESH = 0.05  # MS-HAB's ee_rest_thresh
 GOAL_THRESH = 0.15  # MS-HAB's place goal distance
-# place_wide: the goal's range on the table (x near half, y across), the base's start is drawn around this point
+# place_wide: the goal's range on the table (x: near half, y: across); the base starts around the point
 WIDE_GOAL_X, WIDE_GOAL_Y, WIDE_TARGET_XY = (-0.2, 0.05), 0.35, (-0.075, 0.0)
 
 
@@ -344,9 +344,10 @@ class HabLitePlaceEnv(HabLiteEnv):
 @register_env("HabLitePlaceWide-v0", max_episode_steps=200)
 class HabLitePlaceWideEnv(HabLitePlaceEnv):
     """Place with the goal disc drawn anywhere on the table's near half (x in ``WIDE_GOAL_X``, y within
-    ``WIDE_GOAL_Y``) and the base started around a fixed point instead of the object: neither the base's start
-    nor the object in hand tells where the goal is, so only a policy that sees the disc places it in every scene
-    (a blind release at the goals' mean lands within 0.15 m of it in about half). Not an MS-HAB subtask."""
+    ``WIDE_GOAL_Y``) and the base started around a fixed point instead of the object: neither the base's
+    start nor the object in hand tells where the goal is, so only a policy that sees the disc places it in
+    every scene (a blind release at the goals' mean lands within 0.15 m of it in about half). Not an MS-HAB
+    subtask."""
 
     spread_goal = True
 
