@@ -11,7 +11,9 @@ running nothing. Runs go ``--jobs`` at a time with ``--threads`` torch threads e
 runs beat one 2-thread run); their checkpoints stay under ``--work``, where a killed training run resumes.
 Tables 3 and 4 (InCoM ablations) cover ``--ablation-tasks`` and are read against the full InCoM's Table 1
 cells on those tasks, which they run too. Demos: ``--hold`` steps past the first success, by default the quick
-start's (30 for pick, place and place_wide, which need it: ``benchmarks/results/pick.md``; 0 else).
+start's (30 for pick, place and place_wide, which need it: ``benchmarks/results/pick.md``; 0 else);
+``--perturb TASK=SCALE`` collects that task's demos with DART noise (``incom collect --perturb``; none by
+default).
 """
 
 from __future__ import annotations
@@ -100,11 +102,24 @@ def cell_path(cell: Cell, a) -> Path:
 
 
 def demo_dir(a, task: str) -> Path:
-    return a.work / "demos" / task
+    """One folder per recipe: incom collect resumes a folder, so DART demos never join clean ones."""
+    perturb = perturb_of(a, task)
+    return a.work / "demos" / (f"{task}_perturb{perturb:g}" if perturb else task)
 
 
 def hold_of(a, task: str) -> int:
     return a.hold.get(task, a.hold.get("", 0))
+
+
+def perturb_of(a, task: str) -> float:
+    return a.perturb.get(task, a.perturb.get("", 0.0))
+
+
+def demos_config(a, task: str) -> dict:
+    """The demos' recipe; ``perturb`` only when set, so the cells made before it keep their config_key."""
+    perturb = perturb_of(a, task)
+    return {"task": task, "n": a.demos, "first_seed": DEMO_SEED, "hold": hold_of(a, task),
+            "expert": EXPERT_VERSION} | ({"perturb": perturb} if perturb else {})
 
 
 def config(cell: Cell, a) -> dict:
@@ -113,8 +128,7 @@ def config(cell: Cell, a) -> dict:
     return {"policy": policy, "overrides": overrides, "model": model_config(policy, overrides),
             "train": {"preset": PRESET, "steps": a.steps, "batch_size": a.batch_size, "lr": a.lr,
                       "warmup": a.warmup},
-            "demos": {"task": cell.task, "n": a.demos, "first_seed": DEMO_SEED,
-                      "hold": hold_of(a, cell.task), "expert": EXPERT_VERSION},
+            "demos": demos_config(a, cell.task),
             "eval": {"task": cell.task, "seed": a.eval_seed, "episodes": a.episodes, "execute": a.execute}}
 
 
@@ -223,8 +237,10 @@ def run(cmd: list[str], log: Path | None = None, threads: int | None = None) -> 
 def collect_demos(tasks, a) -> None:
     """Each task's demos, once (incom collect resumes a folder and keeps its first N successful seeds)."""
     for task in tasks:
+        perturb = perturb_of(a, task)
         run(INCOM + ["collect", "--task", task, "--episodes", str(a.demos), "--out", rel(demo_dir(a, task)),
-                     "--seed", str(DEMO_SEED), "--workers", str(a.jobs), "--hold", str(hold_of(a, task))])
+                     "--seed", str(DEMO_SEED), "--workers", str(a.jobs), "--hold", str(hold_of(a, task))]
+            + (["--perturb", str(perturb)] if perturb else []))
 
 
 def demo_seeds(folder: Path) -> list[int]:
@@ -434,13 +450,15 @@ def header(a) -> str:
     tasks = list(dict.fromkeys(t for table in a.tables for t in tasks_of(a, table)))
     holds = {hold_of(a, t) for t in tasks}
     hold = str(min(holds)) if len(holds) == 1 else ", ".join(f"{t} {hold_of(a, t)}" for t in tasks)
+    dart = ", ".join(f"{t} {perturb_of(a, t):g}" for t in tasks if perturb_of(a, t))
     return (f"<!-- command: {command} -->\n\n"
             f"Assembled from the cell JSONs under `{rel(a.cells_dir)}/` (one per row, task and training "
             "seed, each written by the run that made it): every cell's JSON holds its own commands, commit "
             f"and machine, which may differ between cells. `{command} --render` rebuilds this file.\n\n"
             f"Every cell: {PRESET} preset, {a.steps} steps (batch {a.batch_size}, lr {a.lr}, "
             f"warmup {a.warmup}), "
-            f"{a.demos} demos per task (seeds from {DEMO_SEED}, --hold {hold}), training seeds "
+            f"{a.demos} demos per task (seeds from {DEMO_SEED}, --hold {hold}"
+            f"{f', DART --perturb {dart}' if dart else ''}), training seeds "
             f"{' '.join(map(str, a.train_seeds))}; `incom eval` seed {a.eval_seed}, {a.episodes} episodes, "
             f"re-plan every {a.execute} actions.")
 
@@ -467,6 +485,17 @@ def hold_arg(values: list[str]) -> dict[str, int]:
     return holds
 
 
+def perturb_arg(values: list[str]) -> dict[str, float]:
+    """``--perturb place_wide=0.3`` -> {task: scale}; "" is every other task."""
+    scales = {}
+    for value in values:
+        task, _, scale = value.rpartition("=")
+        if not re.fullmatch(r"\d+(\.\d*)?|\.\d+", scale):
+            raise SystemExit(f"tables.py: --perturb {value}: give SCALE or TASK=SCALE (a number >= 0)")
+        scales[task] = float(scale)
+    return scales
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=["pick", "place", "open", "close"], help="Table 1 tasks")
@@ -483,6 +512,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--hold", nargs="+", default=["0", "pick=30", "place=30", "place_wide=30"],
                    metavar="[TASK=]STEPS", help="incom collect --hold: expert steps recorded past the first "
                    "success (the quick start's: 30 for pick, place and place_wide, 0 else)")
+    p.add_argument("--perturb", nargs="+", default=[], metavar="[TASK=]SCALE",
+                   help="incom collect --perturb: DART noise in the demos (none by default)")
     p.add_argument("--steps", type=int, default=2400)
     p.add_argument("--batch-size", type=int, default=16)
     p.add_argument("--lr", type=float, default=3e-4)
@@ -500,7 +531,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     a = p.parse_args(argv)
     a.argv = sys.argv[1:] if argv is None else list(argv)
     a.work, a.cells_dir, a.out = (Path(x).resolve() for x in (a.work, a.cells_dir, a.out))
-    a.hold = hold_arg(a.hold)
+    a.hold, a.perturb = hold_arg(a.hold), perturb_arg(a.perturb)
     return a
 
 

@@ -244,3 +244,26 @@ def test_a_field_added_since_with_another_value_is_another_config(tmp_path, call
     _drop_model_key(tmp_path, "flow_prediction")  # the tiny preset sets it off the class default
     with pytest.raises(SystemExit, match=r"model\.flow_prediction None, now 'sample'"):
         _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--steps", "8", "--render")
+
+
+def test_perturb_per_task_collects_dart_demos_apart_and_enters_the_config(tmp_path, calls, monkeypatch):
+    collects, run = [], tables.run
+
+    def recording(cmd, *args, **kwargs):
+        collects.extend([cmd] if cmd[3] == "collect" else [])
+        return run(cmd, *args, **kwargs)
+    monkeypatch.setattr(tables, "run", recording)
+    _main(tmp_path, "--only", "InCoM", "--train-seeds", "1", "--perturb", "close=0.3", "pick=0.1")
+    assert _cell(tmp_path)["config"]["demos"]["perturb"] == 0.3
+    assert _flag(collects[0], "--perturb") == "0.3"
+    assert _flag(collects[0], "--out").endswith("close_perturb0.3")
+    assert "DART --perturb close 0.3" in (tmp_path / "out" / "tables.md").read_text()
+    with pytest.raises(SystemExit, match="TASK=SCALE"):
+        _main(tmp_path, "--perturb", "close=-1")
+
+
+def test_without_perturb_a_committed_cells_demos_recipe_is_unchanged():
+    committed = json.loads((tables.ROOT / "benchmarks/results/tables/close/incom_s1.json").read_text())
+    a = tables.parse_args(["--tasks", "close"])
+    assert tables.demos_config(a, "close") == committed["config"]["demos"]
+    assert tables.demo_dir(a, "close").name == "close"
