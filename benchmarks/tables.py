@@ -474,26 +474,15 @@ def write_md(done: dict[Cell, dict], a, head: str) -> Path:
 
 # --- CLI ---------------------------------------------------------------------------------------------------
 
-def hold_arg(values: list[str]) -> dict[str, int]:
-    """``--hold 0`` or ``--hold pick=30 place=30`` -> {task: steps}; "" is every other task."""
-    holds = {}
+def per_task_arg(values: list[str], flag: str, unit: str, pattern: str, cast) -> dict:
+    """``FLAG 0`` or ``FLAG pick=30 place=30`` -> {task: value}; "" is every other task."""
+    out = {}
     for value in values:
-        task, _, steps = value.rpartition("=")
-        if not steps.isdigit():
-            raise SystemExit(f"tables.py: --hold {value}: give STEPS or TASK=STEPS (STEPS >= 0)")
-        holds[task] = int(steps)
-    return holds
-
-
-def perturb_arg(values: list[str]) -> dict[str, float]:
-    """``--perturb place_wide=0.3`` -> {task: scale}; "" is every other task."""
-    scales = {}
-    for value in values:
-        task, _, scale = value.rpartition("=")
-        if not re.fullmatch(r"\d+(\.\d*)?|\.\d+", scale):
-            raise SystemExit(f"tables.py: --perturb {value}: give SCALE or TASK=SCALE (a number >= 0)")
-        scales[task] = float(scale)
-    return scales
+        task, _, text = value.rpartition("=")
+        if not re.fullmatch(pattern, text):
+            raise SystemExit(f"tables.py: {flag} {value}: give {unit} or TASK={unit} ({unit} >= 0)")
+        out[task] = cast(text)
+    return out
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -531,7 +520,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     a = p.parse_args(argv)
     a.argv = sys.argv[1:] if argv is None else list(argv)
     a.work, a.cells_dir, a.out = (Path(x).resolve() for x in (a.work, a.cells_dir, a.out))
-    a.hold, a.perturb = hold_arg(a.hold), perturb_arg(a.perturb)
+    a.hold = per_task_arg(a.hold, "--hold", "STEPS", r"\d+", int)
+    a.perturb = per_task_arg(a.perturb, "--perturb", "SCALE", r"\d+(\.\d*)?|\.\d+", float)
     return a
 
 
