@@ -14,7 +14,8 @@
   release-eval  place, from eval JSONs: replays each episode's recorded actions on its env seed (state-only
            env) and reports where the object was let go: step, object-goal offset in the base frame (ahead,
            left), base-goal distance, height above its rest; with --expert the scripted expert's on the same
-           seed; the replay's end distance beside the one eval recorded checks that the replay is faithful
+           seed; the replay's end distance beside the one eval recorded checks that the replay is faithful;
+           --pool also summarises all the files' episodes together (one run's evaluation seeds)
 
 |arm| is the mean over the 7 arm joints (Fetch arm_0..arm_6, not the gripper, head or torso) of |action| in
 the env's action units (what the h5 demos hold and env.step takes, before the policy's normaliser); the onset
@@ -384,7 +385,7 @@ def release_eval(args) -> None:
     from tqdm import tqdm
 
     from incom.envs import SUBTASKS, make_raw
-    envs = {}  # one simulator per place task among the evaluations
+    envs, pooled = {}, []  # one simulator per place task among the evaluations
     try:
         for path in args.evals:
             result = json.loads(Path(path).read_text())
@@ -396,6 +397,10 @@ def release_eval(args) -> None:
             rows = [_release_row(envs[result["task"]], e, args.expert)
                     for e in tqdm(result["episodes"], desc="replay")]
             _print_release_summary(rows)
+            pooled += rows
+        if args.pool and len(args.evals) > 1:
+            print(f"all {len(args.evals)} files pooled ({len(pooled)} episodes):")
+            _print_release_summary(pooled)
     finally:
         for env in envs.values():
             env.close()
@@ -498,6 +503,9 @@ def main() -> None:
     rel = sub.add_parser("release-eval")
     rel.add_argument("--evals", nargs="+", required=True)
     rel.add_argument("--expert", action="store_true", help="also the scripted expert's release on each seed")
+    rel.add_argument("--pool", action="store_true",
+                     help="also summarise the files' episodes together (one run's evaluation seeds: a slope "
+                          "over 20 episodes is noisy)")
     for name in ("teacher", "heldout", "rollouts", "ood", "onset"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)

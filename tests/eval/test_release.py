@@ -1,6 +1,7 @@
 """benchmarks/diagnose.py release-eval: replaying a place episode's actions finds where it let go."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import numpy as np
@@ -95,4 +96,19 @@ def test_an_episode_without_actions_and_an_eval_of_another_task_are_named_errors
     path = tmp_path / "close_seed1.json"
     path.write_text('{"task": "close", "episodes": []}')
     with pytest.raises(ValueError, match="reads place evaluations, not 'close'"):
-        diagnose.release_eval(type("A", (), {"evals": [str(path)], "expert": False})())
+        diagnose.release_eval(type("A", (), {"evals": [str(path)], "expert": False, "pool": False})())
+
+
+@pytest.mark.parametrize("pool", [False, True])
+def test_pool_summarises_the_files_episodes_together(env, tmp_path, capsys, pool):
+    actions = expert_actions(env, 7)
+    episode = {"env_seed": 7, "success": True, "actions": [a.tolist() for a in actions]}
+    paths = []
+    for s in (1, 2):
+        paths.append(tmp_path / f"place_seed{s}.json")
+        paths[-1].write_text(json.dumps({"task": "place", "episodes": [episode]}))
+    diagnose.release_eval(type("A", (), {"evals": [str(p) for p in paths], "expert": False, "pool": pool})())
+    out = capsys.readouterr().out
+    assert out.count("policy successes: 1 released") == 2
+    assert ("all 2 files pooled (2 episodes):" in out) == pool
+    assert ("policy successes: 2 released" in out) == pool
