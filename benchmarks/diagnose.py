@@ -452,6 +452,18 @@ def goal_following(rows: list[dict]) -> tuple[float, float] | None:
     return tuple(float((g[:, i] @ (obj[:, i] - obj[:, i].mean())) / (g[:, i] @ g[:, i])) for i in range(2))
 
 
+def release_spread(rows: list[dict]) -> dict | None:
+    """Where the policy lets go on the table across episodes: the spread (std, m) of its release points,
+    their median distance from the rows' mean goal and their mean offset from it. None with < 3 releases."""
+    rows = [r for r in rows if r["policy"]["release"] and r.get("goal_world") is not None]
+    if len(rows) < 3:
+        return None
+    obj = np.array([r["policy"]["release"]["obj_world"] for r in rows])
+    centre = np.array([r["goal_world"] for r in rows]).mean(0)
+    return {"std": obj.std(0), "from_mean_goal": float(np.median(np.linalg.norm(obj - centre, axis=1))),
+            "offset": obj.mean(0) - centre}
+
+
 def _print_release_summary(rows: list[dict]) -> None:
     """Medians over the episodes that released, split by the policy's success, beside the expert's."""
     for who, ok, label in (("policy", True, "policy successes"), ("policy", False, "policy failures"),
@@ -473,6 +485,12 @@ def _print_release_summary(rows: list[dict]) -> None:
         print(f"  release follows the goal across episodes (slope of the release's place on the table on the "
               f"goal's; 1 = where the disc is, 0 = one place whatever the disc): x {follows[0]:.2f}, "
               f"y {follows[1]:.2f}")
+    spread = release_spread(rows)
+    if spread is not None:
+        sx, sy = 100 * spread["std"]
+        print(f"  releases on the table: std x {sx:.1f} / y {sy:.1f} cm, "
+              f"median {100 * spread['from_mean_goal']:.1f} cm from these scenes' mean goal (mean offset x "
+              f"{100 * spread['offset'][0]:+.1f}, y {100 * spread['offset'][1]:+.1f} cm)")
     far = off_centre(rows)
     if far:
         print(f"  scenes whose goal lies over {100 * GOAL_RADIUS:.0f} cm from these scenes' mean goal (a "

@@ -112,3 +112,16 @@ def test_pool_summarises_the_files_episodes_together(env, tmp_path, capsys, pool
     assert out.count("policy successes: 1 released") == 2
     assert ("all 2 files pooled (2 episodes):" in out) == pool
     assert ("policy successes: 2 released" in out) == pool
+
+
+def test_release_spread_is_zero_for_one_place_and_measures_the_offset_from_the_mean_goal():
+    goals = [[0.0, -0.1], [-0.1, 0.2], [-0.05, 0.0], [-0.05, 0.1]]  # mean (-0.05, 0.05)
+    row = lambda g, obj: {"goal_world": g, "policy": {"release": {"obj_world": obj}}}
+    blind = diagnose.release_spread([row(g, [0.05, 0.05]) for g in goals])
+    np.testing.assert_allclose(blind["std"], (0.0, 0.0), atol=1e-12)
+    assert blind["from_mean_goal"] == pytest.approx(0.1)
+    np.testing.assert_allclose(blind["offset"], (0.1, 0.0), atol=1e-12)
+    sees = diagnose.release_spread([row(g, g) for g in goals])
+    np.testing.assert_allclose(sees["std"], np.std(goals, axis=0))
+    np.testing.assert_allclose(sees["offset"], (0.0, 0.0), atol=1e-12)
+    assert diagnose.release_spread([row(g, g) for g in goals[:2]]) is None
