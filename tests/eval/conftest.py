@@ -20,3 +20,12 @@ def forward_policy(monkeypatch):
         last.bias.zero_()
         last.bias.view(policy.config.horizon, -1)[:, 0] = 1.0
     return policy.eval()
+
+
+@pytest.fixture(scope="module")
+def env(request):
+    """A state-only HabLite env of the test module's ``TASK``, shared by its tests."""
+    from incom.envs import make_raw
+    e = make_raw(request.module.TASK, render=False)
+    yield e
+    e.close()

@@ -1,23 +1,13 @@
 """benchmarks/distractor.py: the same place_wide scene with its distractor box moved, nothing else."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
+from benchmark_script import load
 
-spec = importlib.util.spec_from_file_location("distractor",
-                                              Path(__file__).parents[2] / "benchmarks" / "distractor.py")
-distractor = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(distractor)
+distractor = load("distractor")
 
 
-@pytest.fixture(scope="module")
-def env():
-    from incom.envs import make_raw
-    e = make_raw("place_wide", render=False)
-    yield e
-    e.close()
+TASK = "place_wide"  # the conftest's env
 
 
 def scene_of(env, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

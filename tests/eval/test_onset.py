@@ -1,17 +1,12 @@
 """benchmarks/diagnose.py's arm-onset figures: an action array's onset step, and its place in a chunk."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import torch
+from benchmark_script import load
 
 from incom.layout import FETCH
 
-spec = importlib.util.spec_from_file_location("diagnose",
-                                              Path(__file__).parents[2] / "benchmarks" / "diagnose.py")
-diagnose = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(diagnose)
+diagnose = load("diagnose")
 
 ARM = list(range(7))
 

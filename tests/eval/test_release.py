@@ -1,24 +1,15 @@
 """benchmarks/diagnose.py release-eval: replaying a place episode's actions finds where it let go."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
+from benchmark_script import load
 
-spec = importlib.util.spec_from_file_location("diagnose",
-                                              Path(__file__).parents[2] / "benchmarks" / "diagnose.py")
-diagnose = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(diagnose)
+diagnose = load("diagnose")
 
 
-@pytest.fixture(scope="module")
-def env():
-    from incom.envs import make_raw
-    e = make_raw("place", render=False)
-    yield e
-    e.close()
+TASK = "place"  # the conftest's env
 
 
 def expert_actions(env, seed: int) -> list[np.ndarray]:

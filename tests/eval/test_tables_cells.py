@@ -2,24 +2,20 @@
 second invocation skips it, another config is an error unless --redo, tables.md and the success plot are built
 from the cells alone."""
 
-import importlib.util
 import json
 import re
 from collections import Counter
-from pathlib import Path
 
 import matplotlib.pyplot as plt
 import pytest
+from benchmark_script import load
 
 from incom import cli, viz
 from incom.config import to_dict
 from incom.envs import EXPERT_VERSION
 from incom.policies.incom import PRESETS, InComPolicy
 
-spec = importlib.util.spec_from_file_location("tables",
-                                              Path(__file__).parents[2] / "benchmarks" / "tables.py")
-tables = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(tables)
+tables = load("tables")
 
 SUCCESSES = {1: 6, 2: 3}  # the fake evaluation's successes once per training seed (at the end: one fewer)
 

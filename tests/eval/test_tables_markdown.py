@@ -1,15 +1,10 @@
 """benchmarks/tables.py renders what ran (successes pooled over training seeds, with the binomial ±), marks
 what did not, and averages only complete rows."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
+from benchmark_script import load
 
-spec = importlib.util.spec_from_file_location("tables",
-                                              Path(__file__).parents[2] / "benchmarks" / "tables.py")
-tables = importlib.util.module_from_spec(spec)
-spec.loader.exec_module(tables)
+tables = load("tables")
 
 
 def _cell(successes, at_end=None, failures=None, resumed=False, seconds_of=None, closest=()):
