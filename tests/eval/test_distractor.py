@@ -37,3 +37,13 @@ def test_an_unknown_mode_is_refused(monkeypatch):
     monkeypatch.setattr("sys.argv", ["distractor.py", "swap", "--run", "R"])
     with pytest.raises(SystemExit, match="hide"):
         distractor.main()
+
+
+@pytest.mark.parametrize("args, match", [(["--task", "place_wide", "--workers", "2"], "--workers 1"),
+                                         (["--task", "place"], "only place_wide"),
+                                         (["--workers", "1"], "only place_wide")])
+def test_what_would_evaluate_unchanged_scenes_is_refused(monkeypatch, args, match):
+    monkeypatch.setattr("sys.argv", ["distractor.py", "hide", "--run", "R", *args])
+    with pytest.raises(SystemExit, match=match):
+        distractor.main()
+    distractor.check_eval_args(["--run", "R", "--task", "place_wide", "--workers", "1"])  # what it is for passes
