@@ -46,4 +46,4 @@ def test_what_would_evaluate_unchanged_scenes_is_refused(monkeypatch, args, matc
     monkeypatch.setattr("sys.argv", ["distractor.py", "hide", "--run", "R", *args])
     with pytest.raises(SystemExit, match=match):
         distractor.main()
-    distractor.check_eval_args(["--run", "R", "--task", "place_wide", "--workers", "1"])  # what it is for passes
+    distractor.check_eval_args(["--run", "R", "--task", "place_wide", "--workers", "1"])  # its use passes
