@@ -25,6 +25,15 @@ it was not trained on:
 
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 train --data DEMOS --policy incom_aux ...
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 score --run RUN --data HELDOUT
+
+``--relay READER`` (before ``eval``, after ``--aux W`` when READER is a run) evaluates an oracle run on the
+plain env, its proprio's last entries filled by READER's estimate instead of the true value: an ``incom_aux``
+run's readout, or ``colour`` (the mean of the cloud's points of the disc's rendered colour; a hand-made
+detector). Does a position read from the observation place as the true one does? ``score --reader colour``
+scores that detector like a readout:
+
+  python benchmarks/oracle.py --key goal_pos_wrt_base --relay colour eval --run ORACLE_RUN --task TASK ...
+  python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 --relay AUX_RUN eval --run ORACLE_RUN ...
 """
 
 from __future__ import annotations
@@ -50,6 +59,9 @@ AUX_WEIGHT: float | None = None  # --aux: the value is a training target of inco
 AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
 AUX_FEED = False  # --aux-feed: the head also reads the readout
 AUX_POINTS = False  # --aux-points: the readout is a soft keypoint over the cloud's points instead
+RELAY: str | None = None  # --relay READER: evaluation hands the oracle READER's estimate, not the true value
+DISC_RGB = (0.8627, 0.2314, 0.2314)  # the red disc's colour as the minimal shader renders it (point_rgb)
+DISC_RGB_TOL = 0.03  # per channel; nothing else in the scenes comes this close
 
 
 class OracleDataset(ManiSkillH5Dataset):
@@ -103,7 +115,9 @@ class AuxInComPolicy(InComPolicy):
         """(B, 3) the readout's offset from ``aux_centre`` (metres)."""
         if AUX_POINTS:
             xyz, mask = batch["point_cloud"].float(), batch["point_mask"]
-            logits = self.aux_point_mlp(torch.cat((batch["point_rgb"].float(), xyz), -1))[..., 0]
+            # Inputs near unit range: raw rgb (0-1) beside xyz (metres) learn the disc ~4x slower (offline).
+            feats = torch.cat(((batch["point_rgb"].float() - 0.5) * 4, xyz / 2), -1)
+            logits = self.aux_point_mlp(feats)[..., 0]
             w = logits.masked_fill(~mask, float("-inf")).softmax(-1)
             return (w[..., None] * xyz).sum(1) - self.aux_centre
         c = self.config
@@ -161,6 +175,74 @@ class OracleEnv(IncomEnv):
         return {**obs, "proprio": np.concatenate((obs["proprio"], pose.reshape(-1).astype(np.float32)))}
 
 
+class ColourReader:
+    """The disc's position as the mean of the cloud's points of its colour (the batch's base frame). A frame
+    without one keeps the episode's last estimate, or ``prior`` (the oracle's training mean) before the first;
+    ``found`` says which frames had one."""
+
+    def __init__(self, prior: torch.Tensor):
+        self.prior, self.last, self.found = prior.float(), None, None
+
+    def __call__(self, batch) -> torch.Tensor:
+        rgb, xyz = batch["point_rgb"].float(), batch["point_cloud"].float()
+        hit = ((rgb - torch.tensor(DISC_RGB)).abs().amax(-1) < DISC_RGB_TOL) & batch["point_mask"]
+        n = hit.sum(1, keepdim=True)
+        self.found = n[:, 0] > 0
+        keep = self.prior.expand_as(xyz[:, 0]) if self.last is None else self.last
+        self.last = torch.where(n > 0, (xyz * hit[..., None]).sum(1) / n.clamp(min=1), keep)
+        return self.last
+
+
+def make_reader(spec: str, load, prior: torch.Tensor):
+    """``colour`` or an ``incom_aux`` run (loaded with ``load``) -> a callable batch -> (B, 3) estimate."""
+    if spec == "colour":
+        return ColourReader(prior)
+    from incom.checkpoint import latest_policy_dir
+    if AUX_WEIGHT is None:
+        raise SystemExit("--relay RUN reads an incom_aux run's readout: give --aux W [--aux-points] first")
+    reader = load(latest_policy_dir(spec)).eval()
+    if not isinstance(reader, AuxInComPolicy):
+        raise SystemExit(f"--relay {spec}: {reader.name!r} is not an incom_aux run")
+    return lambda batch: reader.aux_prediction(batch).detach()
+
+
+class Relay:
+    """An oracle policy whose proprio ends with KEY's xyz, fed ``read(batch)`` there instead (evaluation)."""
+
+    def __init__(self, policy, read):
+        self.policy, self.read = policy, read
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def eval(self):
+        self.policy.eval()
+        return self
+
+    def reset(self):
+        self.policy.reset()
+        if isinstance(self.read, ColourReader):
+            self.read.last = None  # a new episode, a new disc
+
+    def predict_action_chunk(self, batch, generator=None):
+        with torch.no_grad():
+            pos = self.read(batch).to(batch["proprio"])
+        return self.policy.predict_action_chunk({**batch, "proprio": torch.cat((batch["proprio"], pos), -1)},
+                                                generator=generator)
+
+
+def install_relay(spec: str) -> None:
+    """``Policy.load`` (what ``incom eval`` calls) returns the oracle wrapped in a :class:`Relay`."""
+    from incom.policies.base import Policy
+    load = Policy.load
+
+    def relay(*args, **kwargs):
+        oracle = load(*args, **kwargs)
+        prior = oracle.normalizer.proprio_mean[-KEYS[KEY]:].detach().cpu()
+        return Relay(oracle, make_reader(spec, load, prior))
+    Policy.load = relay
+
+
 def make_dataset(paths, config, **kwargs):
     return OracleDataset(incom.data.find_h5_files(paths), **incom.data.dataset_kwargs(config, **kwargs))
 
@@ -184,14 +266,19 @@ def score(argv: list[str]) -> int:
     grasp; place: before the release) beside what a blind policy can know at best: the scenes' mean place on
     the table, put in the base frame through the base pose in the proprio (the scored scenes' own mean, so a
     bound the blind cannot beat)."""
-    from probe_position import object_xy, on_table, r2, trained_policy
-    from torch.utils.data import DataLoader, Subset
     p = argparse.ArgumentParser(prog="oracle.py score")
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--reader", choices=("aux", "colour"), default="aux",
+                   help="score the run's aux readout, or the colour detector on the run's point path")
     a = p.parse_args(argv)
+    if a.reader == "aux" and AUX_WEIGHT is None:
+        raise SystemExit("score reads an incom_aux run's readout: give --aux W before it, or --reader colour")
+    from probe_position import object_xy, on_table, r2, trained_policy
+    from torch.utils.data import DataLoader, Subset
     policy = trained_policy(a.run)
+    read = policy.aux_prediction if a.reader == "aux" else ColourReader(torch.full((3,), float("nan")))
     ds = make_dataset([a.data], policy.config)
     xyz, _, grasped = object_xy(ds, KEY)
     held = KEY == "goal_pos_wrt_base"  # place: the goal matters while held; pick: before the grasp
@@ -200,19 +287,26 @@ def score(argv: list[str]) -> int:
     pred, rows, qpos = [], [], []
     with torch.no_grad():
         for batch in DataLoader(Subset(ds, index), batch_size=32):
-            pred.append(policy.aux_prediction(batch)[:, :2].numpy())
+            if a.reader == "colour":
+                read.last = None  # frames of several episodes: no estimate carries over (NaN: none found)
+            pred.append(read(batch)[:, :2].numpy())
             rows += list(zip(batch["episode_index"].tolist(), batch["step"].tolist()))
             qpos.append(batch["proprio"][:, :3].numpy())  # Fetch's proprio starts with qpos: base x, y, yaw
     pred, qpos = np.concatenate(pred).astype(np.float64), np.concatenate(qpos).astype(np.float64)
     y = np.stack([xyz[e][t][:2] for e, t in rows]).astype(np.float64)
     world = on_table(y, qpos)
     blind = to_base(np.broadcast_to(world.mean(0), world.shape), qpos)
+    missing = np.isnan(pred).any(1)
+    if missing.any():
+        print(f"{missing.mean():.1%} of frames show no point of the disc's colour: scored at the blind guess")
+        pred[missing] = blind[missing]
     print(f"{a.run} on {a.data}: {len({e for e, _ in rows})} episodes, {len(y)} frames, {KEY}; on the "
           f"table it spreads {world.std(0)[0] * 100:.1f} / {world.std(0)[1] * 100:.1f} cm (x / y std)")
     print("| readout | R² x, base frame | R² y | R² on the table (world xy) | xy error, median cm | 90th % |")
     print("|---|---|---|---|---|---|")
     errors = {}
-    readout = "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)"
+    readout = ("colour detector" if a.reader == "colour" else
+               "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)")
     for name, guess in ((readout, pred), ("blind: the mean place on the table", blind)):
         errors[name] = err = np.linalg.norm(guess - y, axis=1) * 100
         rx, ry = r2(y, guess)
@@ -229,7 +323,7 @@ def score(argv: list[str]) -> int:
 
 
 def main() -> int:
-    global KEY, AUX_WEIGHT, AUX_FEED, AUX_POINTS
+    global KEY, AUX_WEIGHT, AUX_FEED, AUX_POINTS, RELAY
     argv = sys.argv[1:]
     if argv[:1] == ["--key"]:
         if len(argv) < 2:
@@ -247,10 +341,16 @@ def main() -> int:
             raise SystemExit(f"the aux loss weight must be finite and >= 0, got {AUX_WEIGHT}")
         if argv[:1] == ["--aux-points"]:
             AUX_POINTS, argv = True, argv[1:]
-    if argv[:1] == ["score"] and AUX_WEIGHT is None:
-        raise SystemExit("score reads an incom_aux run's readout: give --aux W before it")
+    if argv[:1] == ["--relay"]:
+        if len(argv) < 3 or argv[2] != "eval":
+            raise SystemExit("--relay READER goes before eval: --relay colour|RUN eval --run ORACLE_RUN ...")
+        if KEYS[KEY] != 3:
+            raise SystemExit(f"--relay fills a position (xyz); --key {KEY} is a pose")
+        RELAY, argv = argv[1], argv[2:]
     incom.data.make_dataset = make_dataset
-    if AUX_WEIGHT is None:
+    if RELAY is not None:
+        install_relay(RELAY)
+    elif AUX_WEIGHT is None:
         incom.envs.make = make_env
     if argv[:1] == ["score"]:
         return score(argv[1:])

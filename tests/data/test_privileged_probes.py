@@ -43,10 +43,13 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
                                            (["--aux"], "--aux needs a loss weight"),
                                            (["--aux-feed", "one", "train"], "--aux-feed needs a loss weight"),
                                            (["--aux", "-1", "train"], "finite and >= 0, got -1.0"),
-                                           (["--aux", "nan", "train"], "finite and >= 0, got nan")])
+                                           (["--aux", "nan", "train"], "finite and >= 0, got nan"),
+                                           (["--relay", "colour", "train"], "goes before eval"),
+                                           (["--relay", "colour"], "goes before eval"),
+                                           (["--relay", "colour", "eval"], "is a pose")])
 def test_oracle_rejects_an_unknown_or_missing_key_or_aux_weight(monkeypatch, argv, message):
     oracle = load("oracle")
-    for name in ("KEY", "AUX_WEIGHT", "AUX_FEED", "AUX_POINTS"):  # main() sets them; restored after
+    for name in ("KEY", "AUX_WEIGHT", "AUX_FEED", "AUX_POINTS", "RELAY"):  # main() sets them; restored after
         monkeypatch.setattr(oracle, name, getattr(oracle, name))
     monkeypatch.setattr("sys.argv", ["oracle.py", *argv])
     with pytest.raises(SystemExit, match=message):
@@ -170,6 +173,76 @@ def test_oracle_score_needs_aux(monkeypatch):
     oracle = load("oracle")
     monkeypatch.setattr(oracle, "KEY", oracle.KEY)  # main() sets the globals; restored after the test
     monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
-    monkeypatch.setattr("sys.argv", ["oracle.py", "--key", "goal_pos_wrt_base", "score", "--run", "x"])
+    argv = ["oracle.py", "--key", "goal_pos_wrt_base", "score", "--run", "x", "--data", "y"]
+    monkeypatch.setattr("sys.argv", argv)
     with pytest.raises(SystemExit, match="give --aux W"):
         oracle.main()
+
+
+def disc_batch(oracle, hits: list[int]) -> dict:
+    """Two frames of 6 grey points; frame b's first ``hits[b]`` points have the disc's colour."""
+    xyz = torch.arange(36, dtype=torch.float32).reshape(2, 6, 3) / 10
+    rgb = torch.full((2, 6, 3), 0.5)
+    for b, n in enumerate(hits):
+        rgb[b, :n] = torch.tensor(oracle.DISC_RGB) + 0.02  # inside the tolerance
+    return {"point_cloud": xyz, "point_rgb": rgb, "point_mask": torch.ones(2, 6, dtype=torch.bool)}
+
+
+def test_colour_reader_averages_the_disc_coloured_points_and_keeps_its_last_estimate():
+    oracle = load("oracle")
+    prior = torch.tensor([9.0, 8.0, 7.0])
+    read = oracle.ColourReader(prior)
+    first = disc_batch(oracle, [2, 0])
+    est = read(first)
+    torch.testing.assert_close(est[0], first["point_cloud"][0, :2].mean(0))
+    torch.testing.assert_close(est[1], prior)  # nothing seen yet: the prior
+    assert read.found.tolist() == [True, False]
+    second = disc_batch(oracle, [0, 3])
+    second["point_mask"][1, 2] = False  # an invalid point of the colour does not count
+    est2 = read(second)
+    torch.testing.assert_close(est2[0], est[0])  # lost from view: the last estimate
+    torch.testing.assert_close(est2[1], second["point_cloud"][1, :2].mean(0))
+
+
+class FakeOracle:
+    name, config = "fake", "its config"
+
+    def __init__(self):
+        self.seen, self.resets = None, 0
+        self.normalizer = type("N", (), {"proprio_mean": torch.tensor([0.0, 0.0, 1.0, 2.0, 3.0])})()
+
+    def reset(self):
+        self.resets += 1
+
+    def eval(self):
+        return self
+
+    def predict_action_chunk(self, batch, generator=None):
+        self.seen = batch
+        return torch.zeros(len(batch["proprio"]), 8, 2)
+
+
+def test_relay_hands_the_oracle_the_readers_estimate_in_place_of_the_true_value(monkeypatch):
+    from incom.policies.base import Policy
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "KEY", "goal_pos_wrt_base")
+    monkeypatch.setattr(Policy, "load", lambda *a, **k: FakeOracle())  # restored after the test
+    oracle.install_relay("colour")
+    relay = Policy.load("some/dir").eval()
+    assert isinstance(relay, oracle.Relay) and relay.name == "fake" and relay.config == "its config"
+    torch.testing.assert_close(relay.read.prior, torch.tensor([1.0, 2.0, 3.0]))  # the oracle's mean goal
+    batch = {**disc_batch(oracle, [1, 0]), "proprio": torch.ones(2, 2)}
+    relay.predict_action_chunk(batch)
+    seen = relay.policy.seen["proprio"]
+    assert seen.shape == (2, 5)
+    torch.testing.assert_close(seen[0, 2:], batch["point_cloud"][0, 0])
+    torch.testing.assert_close(seen[1, 2:], torch.tensor([1.0, 2.0, 3.0]))
+    relay.reset()  # a new episode forgets the last disc
+    assert relay.read.last is None and relay.policy.resets == 1
+
+
+def test_relay_from_a_run_needs_the_aux_flags(monkeypatch):
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
+    with pytest.raises(SystemExit, match="give --aux W"):
+        oracle.make_reader("runs/some_run", lambda d: None, torch.zeros(3))
