@@ -15,7 +15,9 @@
            env) and reports where the object was let go: step, object-goal offset in the base frame (ahead,
            left), base-goal distance, height above its rest; with --expert the scripted expert's on the same
            seed; the replay's end distance beside the one eval recorded checks that the replay is faithful;
-           --pool also summarises all the files' episodes together (one run's evaluation seeds)
+           --pool also summarises all the files' episodes together (one run's evaluation seeds); --plot
+           PNG draws each run's release against the disc across the table (a panel per run: the files of
+           one folder, RUN/eval/ counting as RUN)
 
 |arm| is the mean over the 7 arm joints (Fetch arm_0..arm_6, not the gripper, head or torso) of |action| in
 the env's action units (what the h5 demos hold and env.step takes, before the policy's normaliser); the onset
@@ -385,7 +387,7 @@ def release_eval(args) -> None:
     from tqdm import tqdm
 
     from incom.envs import SUBTASKS, make_raw
-    envs, pooled = {}, []  # one simulator per place task among the evaluations
+    envs, pooled, groups = {}, [], {}  # one simulator per place task among the evaluations
     try:
         for path in args.evals:
             result = json.loads(Path(path).read_text())
@@ -398,12 +400,49 @@ def release_eval(args) -> None:
                     for e in tqdm(result["episodes"], desc="replay")]
             _print_release_summary(rows)
             pooled += rows
+            groups.setdefault(run_label(path), []).extend(rows)
+        if args.plot:
+            plot_releases(groups, args.plot)
         if args.pool and len(args.evals) > 1:
             print(f"all {len(args.evals)} files pooled ({len(pooled)} episodes):")
             _print_release_summary(pooled)
     finally:
         for env in envs.values():
             env.close()
+
+
+def run_label(path: str) -> str:
+    """An evaluation file's run: its folder, ``RUN/eval`` counting as ``RUN``."""
+    from pathlib import Path
+    folder = Path(path).parent
+    return str(folder.parent if folder.name == "eval" else folder)
+
+
+def plot_releases(groups: dict[str, list[dict]], out: str) -> None:
+    """One panel per run: the release's y on the table against the disc's (world, from the runs' mean
+    goal), successes filled; the diagonal is where the disc is, a flat line a blind release."""
+    from incom.viz import _pyplot, _save
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(groups), figsize=(3.2 * len(groups), 3.4), squeeze=False, sharey=True)
+    centre = np.mean([r["goal_world"] for rows in groups.values() for r in rows], axis=0)
+    for ax, (label, rows) in zip(axes[0], groups.items()):
+        rel = [r for r in rows if r["policy"]["release"]]
+        for ok, style in ((True, {"color": "C2"}), (False, {"facecolors": "none", "edgecolors": "C3"})):
+            pts = [(r["goal_world"][1], r["policy"]["release"]["obj_world"][1])
+                   for r in rel if r["success"] == ok]
+            if pts:
+                g, o = (np.array(pts) - centre[1]).T * 100
+                ax.scatter(g, o, s=18, label="placed" if ok else "missed", **style)
+        lim = [-45, 45]
+        ax.plot(lim, lim, "k--", lw=0.8)
+        follows = goal_following(rows)
+        slope = "" if follows is None else f"; slope {follows[1]:.2f}"
+        ax.set_title(f"{label}\n{sum(r['success'] for r in rows)}/{len(rows)} placed{slope}", fontsize=8)
+        ax.set_xlabel("disc y (cm)")
+        ax.set_xlim(lim)
+    axes[0][0].set_ylabel("release y (cm)")
+    axes[0][0].legend(fontsize=7, loc="upper left")
+    _save(fig, out)
 
 
 def _release_row(env, e: dict, expert: bool) -> dict:
@@ -524,6 +563,8 @@ def main() -> None:
     rel.add_argument("--pool", action="store_true",
                      help="also summarise the files' episodes together (one run's evaluation seeds: a slope "
                           "over 20 episodes is noisy)")
+    rel.add_argument("--plot", metavar="PNG",
+                     help="draw each run's release against the disc across the table, a panel per run")
     for name in ("teacher", "heldout", "rollouts", "ood", "onset"):
         q = sub.add_parser(name)
         q.add_argument("--policy", required=True)

@@ -87,7 +87,8 @@ def test_an_episode_without_actions_and_an_eval_of_another_task_are_named_errors
     path = tmp_path / "close_seed1.json"
     path.write_text('{"task": "close", "episodes": []}')
     with pytest.raises(ValueError, match="reads place evaluations, not 'close'"):
-        diagnose.release_eval(type("A", (), {"evals": [str(path)], "expert": False, "pool": False})())
+        diagnose.release_eval(type("A", (), {"evals": [str(path)], "expert": False, "pool": False,
+                                             "plot": None})())
 
 
 @pytest.mark.parametrize("pool", [False, True])
@@ -98,8 +99,11 @@ def test_pool_summarises_the_files_episodes_together(env, tmp_path, capsys, pool
     for s in (1, 2):
         paths.append(tmp_path / f"place_seed{s}.json")
         paths[-1].write_text(json.dumps({"task": "place", "episodes": [episode]}))
-    diagnose.release_eval(type("A", (), {"evals": [str(p) for p in paths], "expert": False, "pool": pool})())
+    png = tmp_path / "release.png"
+    diagnose.release_eval(type("A", (), {"evals": [str(p) for p in paths], "expert": False, "pool": pool,
+                                         "plot": str(png) if pool else None})())
     out = capsys.readouterr().out
+    assert png.is_file() == pool and (not pool or png.read_bytes()[:4] == b"\x89PNG")
     assert out.count("policy successes: 1 released") == 2
     assert ("all 2 files pooled (2 episodes):" in out) == pool
     assert ("policy successes: 2 released" in out) == pool
@@ -116,3 +120,8 @@ def test_release_spread_is_zero_for_one_place_and_measures_the_offset_from_the_m
     np.testing.assert_allclose(sees["std"], np.std(goals, axis=0))
     np.testing.assert_allclose(sees["offset"], (0.0, 0.0), atol=1e-12)
     assert diagnose.release_spread([row(g, g) for g in goals[:2]]) is None
+
+
+def test_a_runs_label_is_its_folder_with_eval_folded_into_the_run():
+    assert diagnose.run_label("runs/a/eval/place_seed1.json") == "runs/a"
+    assert diagnose.run_label("runs/relay/place_seed2.json") == "runs/relay"
