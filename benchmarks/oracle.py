@@ -19,9 +19,10 @@ tokens alone, the proprio token excluded, read out to the position's xyz), squar
 weighted ``W`` beside the action loss; evaluation runs the plain env. ``--aux-feed W`` also hands the head
 that readout (detached: only the aux loss trains it; with W = 0 the head's loss alone does, a label-free
 keypoint) as a token of c and in its global vector: does the head use the position when perception gives it
-in one place? ``--aux-points`` after either: the readout is a soft keypoint over the cloud's points
-(``AuxInComPolicy``). ``score --run RUN --data DEMOS`` says how well the readout finds the position on demos
-it was not trained on:
+in one place? ``--aux-tf W`` feeds it the same way, but in training the true position (teacher forcing: the
+head learns on what the oracle had, the readout learns beside it) and the readout only at test.
+``--aux-points`` after any of them: the readout is a soft keypoint over the points (``AuxInComPolicy``).
+``score --run RUN --data DEMOS`` says how well the readout finds the position on demos it was not trained on:
 
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 train --data DEMOS --policy incom_aux ...
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 score --run RUN --data HELDOUT
@@ -58,6 +59,7 @@ KEY = "obj_pose_wrt_base"
 AUX_WEIGHT: float | None = None  # --aux: the value is a training target of incom_aux, not an input
 AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
 AUX_FEED = False  # --aux-feed: the head also reads the readout
+AUX_TF = False  # --aux-tf: fed like --aux-feed, the true value in training (teacher forcing)
 AUX_POINTS = False  # --aux-points: the readout is a soft keypoint over the cloud's points instead
 RELAY: str | None = None  # --relay READER: evaluation hands the oracle READER's estimate, not the true value
 DISC_RGB = (0.8627, 0.2314, 0.2314)  # the red disc's colour as the minimal shader renders it (point_rgb)
@@ -108,7 +110,7 @@ class AuxInComPolicy(InComPolicy):
             self.aux_query = nn.Parameter(torch.randn(1, 1, D) * 0.02)
             self.aux_attn = nn.MultiheadAttention(D, config.decoder_heads, batch_first=True)
             self.aux_out = nn.Linear(D, 3)
-        self.aux_in = nn.Linear(3, D) if AUX_FEED else None
+        self.aux_in = nn.Linear(3, D) if AUX_FEED or AUX_TF else None
         self.register_buffer("aux_centre", torch.full((3,), float("nan")))
 
     def _readout(self, batch, enc) -> torch.Tensor:
@@ -133,7 +135,10 @@ class AuxInComPolicy(InComPolicy):
         if self.aux_in is None:
             return {**enc, "aux": aux}
         # In 10 cm units from the centre, as the loss sees it; weight 0: the head's loss alone trains it.
-        fed = self.aux_in((aux if AUX_WEIGHT == 0 else aux.detach()) / AUX_UNIT)
+        fed = aux if AUX_WEIGHT == 0 else aux.detach()
+        if AUX_TF and "aux_target" in batch:  # training: the head learns on the true value
+            fed = batch["aux_target"].to(aux) - self.aux_centre
+        fed = self.aux_in(fed / AUX_UNIT)
         cond = torch.cat((enc["cond"], fed[:, None]), 1)
         cond_mask = torch.cat((enc["cond_mask"], enc["cond_mask"][:, :1]), 1)
         glob = fed if enc["glob"] is None else enc["glob"] + fed
@@ -323,7 +328,7 @@ def score(argv: list[str]) -> int:
 
 
 def main() -> int:
-    global KEY, AUX_WEIGHT, AUX_FEED, AUX_POINTS, RELAY
+    global KEY, AUX_WEIGHT, AUX_FEED, AUX_TF, AUX_POINTS, RELAY
     argv = sys.argv[1:]
     if argv[:1] == ["--key"]:
         if len(argv) < 2:
@@ -331,8 +336,8 @@ def main() -> int:
         KEY, argv = argv[1], argv[2:]
         if KEY not in KEYS:
             raise SystemExit(f"--key must be one of {sorted(KEYS)}, got {KEY!r}")
-    if argv[:1] in (["--aux"], ["--aux-feed"]):
-        AUX_FEED = argv[0] == "--aux-feed"
+    if argv[:1] in (["--aux"], ["--aux-feed"], ["--aux-tf"]):
+        AUX_FEED, AUX_TF = argv[0] == "--aux-feed", argv[0] == "--aux-tf"
         try:
             AUX_WEIGHT, argv = float(argv[1]), argv[2:]
         except (IndexError, ValueError):

@@ -42,6 +42,7 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
                                            (["--key"], "--key needs a value"),
                                            (["--aux"], "--aux needs a loss weight"),
                                            (["--aux-feed", "one", "train"], "--aux-feed needs a loss weight"),
+                                           (["--aux-tf"], "--aux-tf needs a loss weight"),
                                            (["--aux", "-1", "train"], "finite and >= 0, got -1.0"),
                                            (["--aux", "nan", "train"], "finite and >= 0, got nan"),
                                            (["--relay", "colour", "train"], "goes before eval"),
@@ -49,7 +50,7 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
                                            (["--relay", "colour", "eval"], "is a pose")])
 def test_oracle_rejects_an_unknown_or_missing_key_or_aux_weight(monkeypatch, argv, message):
     oracle = load("oracle")
-    for name in ("KEY", "AUX_WEIGHT", "AUX_FEED", "AUX_POINTS", "RELAY"):  # main() sets them; restored after
+    for name in ("KEY", "AUX_WEIGHT", "AUX_FEED", "AUX_TF", "AUX_POINTS", "RELAY"):  # main() sets; restored
         monkeypatch.setattr(oracle, name, getattr(oracle, name))
     monkeypatch.setattr("sys.argv", ["oracle.py", *argv])
     with pytest.raises(SystemExit, match=message):
@@ -246,3 +247,23 @@ def test_relay_from_a_run_needs_the_aux_flags(monkeypatch):
     monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
     with pytest.raises(SystemExit, match="give --aux W"):
         oracle.make_reader("runs/some_run", lambda d: None, torch.zeros(3))
+
+
+def test_aux_tf_feeds_the_head_the_true_position_in_training_and_the_readout_at_test(monkeypatch):
+    from incom.testing import random_batch
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", 1.0)
+    monkeypatch.setattr(oracle, "AUX_TF", True)
+    b = random_batch(2, S=37, N=300, img=56, seed=1)
+    b["aux_target"] = torch.tensor([[0.6, 0.1, 0.62], [0.9, -0.2, 0.62]])
+    policy = aux_policy()
+    obs = {k: v for k, v in b.items() if k not in ("actions", "aux_target")}
+    flows, chunks = [], []
+    for scale in (1.0, 50.0):  # the readout moved far: training's head input must not move with it
+        with torch.no_grad():
+            policy.aux_out.weight.mul_(scale)
+        _, logs = policy.train()(b, torch.Generator().manual_seed(3))
+        flows.append(logs["loss/flow"])
+        chunks.append(policy.eval().predict_action_chunk(obs, generator=torch.Generator().manual_seed(4)))
+    torch.testing.assert_close(flows[0], flows[1])
+    assert not torch.allclose(chunks[0], chunks[1])  # at test the head reads the readout
