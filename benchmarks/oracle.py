@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 
 import numpy as np
 import torch
@@ -193,21 +194,28 @@ class ColourReader:
         hit = ((rgb - torch.tensor(DISC_RGB)).abs().amax(-1) < DISC_RGB_TOL) & batch["point_mask"]
         n = hit.sum(1, keepdim=True)
         self.found = n[:, 0] > 0
+        if self.last is None and not self.found.all():
+            warnings.warn("colour reader: no point of the disc's colour in an episode's first frame; the "
+                          "prior stands in (a changed shader or colour finds none at all)", stacklevel=2)
         keep = self.prior.expand_as(xyz[:, 0]) if self.last is None else self.last
         self.last = torch.where(n > 0, (xyz * hit[..., None]).sum(1) / n.clamp(min=1), keep)
         return self.last
 
 
-def make_reader(spec: str, load, prior: torch.Tensor):
-    """``colour`` or an ``incom_aux`` run (loaded with ``load``) -> a callable batch -> (B, 3) estimate."""
+def make_reader(spec: str, load, oracle):
+    """``colour`` or an ``incom_aux`` run (loaded with ``load``) -> a callable batch -> (B, 3) estimate, for
+    ``oracle``: the colour reader's prior is its training mean; a run must fuse its points as the oracle's."""
     if spec == "colour":
-        return ColourReader(prior)
+        return ColourReader(oracle.normalizer.proprio_mean[-KEYS[KEY]:].detach().cpu())
     from incom.checkpoint import latest_policy_dir
     if AUX_WEIGHT is None:
         raise SystemExit("--relay RUN reads an incom_aux run's readout: give --aux W [--aux-points] first")
     reader = load(latest_policy_dir(spec)).eval()
     if not isinstance(reader, AuxInComPolicy):
         raise SystemExit(f"--relay {spec}: {reader.name!r} is not an incom_aux run")
+    if reader.config.points != oracle.config.points:
+        raise SystemExit(f"--relay {spec}: its points config differs from the oracle's (the env fuses the "
+                         f"oracle's): {reader.config.points} vs {oracle.config.points}")
     return lambda batch: reader.aux_prediction(batch).detach()
 
 
@@ -243,8 +251,7 @@ def install_relay(spec: str) -> None:
 
     def relay(*args, **kwargs):
         oracle = load(*args, **kwargs)
-        prior = oracle.normalizer.proprio_mean[-KEYS[KEY]:].detach().cpu()
-        return Relay(oracle, make_reader(spec, load, prior))
+        return Relay(oracle, make_reader(spec, load, oracle))
     Policy.load = relay
 
 

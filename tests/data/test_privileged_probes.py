@@ -194,7 +194,8 @@ def test_colour_reader_averages_the_disc_coloured_points_and_keeps_its_last_esti
     prior = torch.tensor([9.0, 8.0, 7.0])
     read = oracle.ColourReader(prior)
     first = disc_batch(oracle, [2, 0])
-    est = read(first)
+    with pytest.warns(UserWarning, match="prior stands in"):
+        est = read(first)
     torch.testing.assert_close(est[0], first["point_cloud"][0, :2].mean(0))
     torch.testing.assert_close(est[1], prior)  # nothing seen yet: the prior
     assert read.found.tolist() == [True, False]
@@ -233,7 +234,8 @@ def test_relay_hands_the_oracle_the_readers_estimate_in_place_of_the_true_value(
     assert isinstance(relay, oracle.Relay) and relay.name == "fake" and relay.config == "its config"
     torch.testing.assert_close(relay.read.prior, torch.tensor([1.0, 2.0, 3.0]))  # the oracle's mean goal
     batch = {**disc_batch(oracle, [1, 0]), "proprio": torch.ones(2, 2)}
-    relay.predict_action_chunk(batch)
+    with pytest.warns(UserWarning, match="prior stands in"):  # frame 1 shows no disc
+        relay.predict_action_chunk(batch)
     seen = relay.policy.seen["proprio"]
     assert seen.shape == (2, 5)
     torch.testing.assert_close(seen[0, 2:], batch["point_cloud"][0, 0])
@@ -242,11 +244,21 @@ def test_relay_hands_the_oracle_the_readers_estimate_in_place_of_the_true_value(
     assert relay.read.last is None and relay.policy.resets == 1
 
 
-def test_relay_from_a_run_needs_the_aux_flags(monkeypatch):
+def test_relay_from_a_run_needs_the_aux_flags_and_the_oracles_point_path(monkeypatch, tmp_path):
+    from incom.policies import make_policy
     oracle = load("oracle")
     monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
     with pytest.raises(SystemExit, match="give --aux W"):
-        oracle.make_reader("runs/some_run", lambda d: None, torch.zeros(3))
+        oracle.make_reader("runs/some_run", lambda d: None, FakeOracle())
+    monkeypatch.setattr(oracle, "AUX_WEIGHT", 1.0)
+    monkeypatch.setattr("incom.checkpoint.latest_policy_dir", lambda run: run)
+    reader = aux_policy()
+    other = make_policy("incom", "tiny", decoder="dense", **{"points.min_z": 0.05})
+    with pytest.raises(SystemExit, match="points config differs"):
+        oracle.make_reader("runs/aux", lambda d: reader, other)
+    plain = make_policy("mlp", "tiny")
+    with pytest.raises(SystemExit, match="not an incom_aux run"):
+        oracle.make_reader("runs/mlp", lambda d: plain, other)
 
 
 def test_aux_tf_feeds_the_head_the_true_position_in_training_and_the_readout_at_test(monkeypatch):
