@@ -174,6 +174,10 @@ def test_oracle_score_needs_aux(monkeypatch):
     oracle = load("oracle")
     monkeypatch.setattr(oracle, "KEY", oracle.KEY)  # main() sets the globals; restored after the test
     monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
+    import incom.data
+    import incom.envs
+    monkeypatch.setattr(incom.envs, "make", incom.envs.make)  # main() patches both before score() refuses
+    monkeypatch.setattr(incom.data, "make_dataset", incom.data.make_dataset)
     argv = ["oracle.py", "--key", "goal_pos_wrt_base", "score", "--run", "x", "--data", "y"]
     monkeypatch.setattr("sys.argv", argv)
     with pytest.raises(SystemExit, match="give --aux W"):
