@@ -35,6 +35,11 @@ scores that detector like a readout:
 
   python benchmarks/oracle.py --key goal_pos_wrt_base --relay colour eval --run ORACLE_RUN --task TASK ...
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 --relay AUX_RUN eval --run ORACLE_RUN ...
+
+The ``--aux-feed W --aux-points`` keypoint ships as ``InComConfig.keypoint_target`` (``incom train --set
+keypoint_target=KEY``, the same PointKeypoint); ``score --reader keypoint`` scores such a run's keypoint:
+
+  python benchmarks/oracle.py score --reader keypoint --run RUN --data HELDOUT
 """
 
 from __future__ import annotations
@@ -52,6 +57,7 @@ import incom.envs
 from incom.cli import main as cli_main
 from incom.data.maniskill_h5 import ManiSkillH5Dataset
 from incom.envs.wrapper import IncomEnv
+from incom.model.keypoint import PointKeypoint
 from incom.policies.base import register_policy
 from incom.policies.incom import InComPolicy
 
@@ -105,8 +111,7 @@ class AuxInComPolicy(InComPolicy):
         super().__init__(config)
         D = config.dim
         if AUX_POINTS:
-            self.aux_point_mlp = nn.Sequential(nn.Linear(6, 64), nn.GELU(), nn.Linear(64, 64), nn.GELU(),
-                                               nn.Linear(64, 1))
+            self.aux_point = PointKeypoint()
         else:
             self.aux_query = nn.Parameter(torch.randn(1, 1, D) * 0.02)
             self.aux_attn = nn.MultiheadAttention(D, config.decoder_heads, batch_first=True)
@@ -117,12 +122,8 @@ class AuxInComPolicy(InComPolicy):
     def _readout(self, batch, enc) -> torch.Tensor:
         """(B, 3) the readout's offset from ``aux_centre`` (metres)."""
         if AUX_POINTS:
-            xyz, mask = batch["point_cloud"].float(), batch["point_mask"]
-            # Inputs near unit range: raw rgb (0-1) beside xyz (metres) learn the disc ~4x slower (offline).
-            feats = torch.cat(((batch["point_rgb"].float() - 0.5) * 4, xyz / 2), -1)
-            logits = self.aux_point_mlp(feats)[..., 0]
-            w = logits.masked_fill(~mask, float("-inf")).softmax(-1)
-            return (w[..., None] * xyz).sum(1) - self.aux_centre
+            xyz, rgb = batch["point_cloud"].float(), batch["point_rgb"].float()
+            return self.aux_point(xyz, rgb, batch["point_mask"]) - self.aux_centre
         c = self.config
         extra = 1 + c.intent_token + (c.history if c.history_tokens else 0)
         tokens, mask = enc["cond"][:, :-extra], enc["cond_mask"][:, :-extra]
@@ -282,18 +283,18 @@ def score(argv: list[str]) -> int:
     p.add_argument("--run", required=True)
     p.add_argument("--data", required=True)
     p.add_argument("--stride", type=int, default=5)
-    p.add_argument("--reader", choices=("aux", "colour"), default="aux",
-                   help="score the run's aux readout, or the colour detector on the run's point path")
+    p.add_argument("--reader", choices=("aux", "colour", "keypoint"), default="aux",
+                   help="score the run's aux readout, the colour detector on the run's point path, or an "
+                        "incom run's keypoint (its keypoint_target is the key)")
     a = p.parse_args(argv)
     if a.reader == "aux" and AUX_WEIGHT is None:
         raise SystemExit("score reads an incom_aux run's readout: give --aux W before it, or --reader colour")
     from probe_position import object_xy, on_table, r2, trained_policy
     from torch.utils.data import DataLoader, Subset
     policy = trained_policy(a.run)
-    read = policy.aux_prediction if a.reader == "aux" else ColourReader(torch.full((3,), float("nan")))
-    ds = make_dataset([a.data], policy.config)
-    xyz, _, grasped = object_xy(ds, KEY)
-    held = KEY == "goal_pos_wrt_base"  # place: the goal matters while held; pick: before the grasp
+    read, key, ds = _reader(a.reader, policy, a.data)
+    xyz, _, grasped = object_xy(ds, key)
+    held = key == "goal_pos_wrt_base"  # place: the goal matters while held; pick: before the grasp
     frames = [(i, *ds.index.locate(i)) for i in range(len(ds))]
     index = [i for i, e, t in frames if t % a.stride == 0 and grasped[e][t] == held]
     pred, rows, qpos = [], [], []
@@ -312,13 +313,13 @@ def score(argv: list[str]) -> int:
     if missing.any():
         print(f"{missing.mean():.1%} of frames show no point of the disc's colour: scored at the blind guess")
         pred[missing] = blind[missing]
-    print(f"{a.run} on {a.data}: {len({e for e, _ in rows})} episodes, {len(y)} frames, {KEY}; on the "
+    print(f"{a.run} on {a.data}: {len({e for e, _ in rows})} episodes, {len(y)} frames, {key}; on the "
           f"table it spreads {world.std(0)[0] * 100:.1f} / {world.std(0)[1] * 100:.1f} cm (x / y std)")
     print("| readout | R² x, base frame | R² y | R² on the table (world xy) | xy error, median cm | 90th % |")
     print("|---|---|---|---|---|---|")
     errors = {}
-    readout = ("colour detector" if a.reader == "colour" else
-               "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)")
+    readout = {"colour": "colour detector", "keypoint": f"keypoint_target={key}"}.get(
+        a.reader, "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)")
     for name, guess in ((readout, pred), ("blind: the mean place on the table", blind)):
         errors[name] = err = np.linalg.norm(guess - y, axis=1) * 100
         rx, ry = r2(y, guess)
@@ -332,6 +333,18 @@ def score(argv: list[str]) -> int:
         cells = " | ".join(f"{np.median(e[band]):.1f}" if band.any() else "" for e in errors.values())
         print(f"| {lo:g}-{hi:g} m | {band.sum()} | {cells} |")
     return 0
+
+
+def _reader(kind: str, policy, data: str):
+    """(batch -> (B, 3) estimate, the key it estimates, the run's dataset on ``data``) for ``score``."""
+    if kind == "keypoint":
+        key = policy.config.keypoint_target
+        if key is None:
+            raise SystemExit("--reader keypoint scores an incom run trained with --set keypoint_target=KEY")
+        ds = ManiSkillH5Dataset(incom.data.find_h5_files([data]), **incom.data.dataset_kwargs(policy.config))
+        return lambda batch: policy.keypoint_position(policy.prepare_batch(batch)), key, ds
+    read = policy.aux_prediction if kind == "aux" else ColourReader(torch.full((3,), float("nan")))
+    return read, KEY, make_dataset([data], policy.config)
 
 
 def main() -> int:

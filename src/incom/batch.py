@@ -19,6 +19,7 @@ action_history     (B, H, A)           float     the last H executed actions, ol
 history_mask       (B, H)              bool      optional, True = real past action
 actions            (B, Tp, A)          float     training target only
 action_mask        (B, Tp)             bool      optional, True = real future action (False = padding)
+target/<key>       (B, K)              float     training only: a privileged value ``spec.targets`` names
 =================  ==================  ========  =============================================
 
 Every float field is finite with ``|x| <= MAX_ABS``. A batch may also carry a precomputed *point plan*, the
@@ -52,6 +53,7 @@ EXAMPLE_PROPRIO = 32  # proprio size of example batches for a spec that takes an
 ROTATION_TOL = 1e-2  # calibrations written to a few decimals pass; scaled or sheared matrices do not
 PLAN_PREFIX = "point_plan/"  # the keys of a batch's point plan
 PLAN_POINTS = PLAN_PREFIX + "points"  # (2, P) (sample, point) of each valid point
+TARGET_PREFIX = "target/"  # a privileged training target's key: TARGET_PREFIX + its obs/extra name
 
 
 class SamplePlanner(Protocol):
@@ -73,6 +75,8 @@ class BatchSpec:
     validation does not enforce them, since policies resize images and take any point count.
     ``proprio_dim`` ``None`` means "any size". ``sample_plan``: the per-sample index work the policy can take
     precomputed (InCoM's sparse encoder: ``incom.model.point_plan.PointPlanner``), None for none.
+    ``targets``: privileged values (simulator state such as MS-HAB's ``goal_pos_wrt_base``) a training batch
+    must carry as ``target/<key>``, (B, K) float; never an input, so evaluation and the server go without.
     """
 
     action_dim: int
@@ -89,6 +93,7 @@ class BatchSpec:
     n_points: int | None = None
     sampling: PointSampling = field(default_factory=PointSampling)  # which pixels a pipeline fuses to points
     sample_plan: SamplePlanner | None = None
+    targets: tuple[str, ...] = ()  # privileged obs/extra keys training batches carry as target/<key>
 
     def __post_init__(self):
         for name in ("image_size", "n_points"):
@@ -243,10 +248,24 @@ def _check_plan_points(batch: Batch, B: int) -> None:
         _fail(PLAN_POINTS, "does not plan this batch's valid points (a plan made for other points?)")
 
 
+def _check_targets(batch: Batch, spec: BatchSpec) -> None:
+    """A training batch carries each of ``spec.targets`` as a finite (B, K) float ``target/<key>``."""
+    for name in spec.targets:
+        key = TARGET_PREFIX + name
+        if key not in batch:
+            raise ValueError(f"batch is missing the training target {key!r}: the policy trains on the "
+                             f"privileged {name!r}, so its demos must record obs/extra/{name}")
+        t = batch[key]
+        if not isinstance(t, torch.Tensor) or not t.is_floating_point() or t.dim() != 2:
+            _fail(key, "must be a (B, K) floating-point tensor")
+        _check_magnitude(key, t)
+
+
 def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int:
     """Raise ``ValueError`` naming the first bad field; return the batch size.
 
-    Checks, in order: required fields (``spec.required``, + ``actions`` when ``train``), tensor types, a
+    Checks, in order: required fields (``spec.required``, + ``actions`` and ``spec.targets`` when ``train``),
+    tensor types, a
     non-empty batch, then per field dtype, shape and values (finite, ``|x| <= MAX_ABS``, the range rules in
     the module table). An empty point cloud is an error only where the spec needs points. A point plan's keys
     must be integer tensors whose points are exactly the batch's valid ones, sample by sample.
@@ -256,6 +275,8 @@ def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int
     for key in spec.required + (("actions",) if train else ()):
         if key not in batch:
             raise ValueError(f"batch is missing required field {key!r}")
+    if train:
+        _check_targets(batch, spec)
     for key, t in batch.items():
         if key in OBS_KEYS + TARGET_KEYS and not isinstance(t, torch.Tensor):
             _fail(key, f"must be a torch.Tensor, got {type(t).__name__}")
@@ -275,7 +296,8 @@ def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int
 
 def example_batch(spec: BatchSpec, B: int = 1, *, image_size: int | None = None, n_points: int | None = None,
                   generator: torch.Generator | None = None, with_targets: bool = False) -> Batch:
-    """A valid random batch sized by ``spec`` (training targets too ``with_targets``): warm-up, benchmarks.
+    """A valid random batch sized by ``spec`` (training targets too ``with_targets``, ``spec.targets`` as one
+    of each sample's points): warm-up, benchmarks.
 
     Every observation field is present, camera fields where ``spec`` names cameras, so any policy finds what
     it reads: points uniform in a 2 x 2 x 1.5 m box ahead of the base (all valid), random images and colours,
@@ -301,6 +323,8 @@ def example_batch(spec: BatchSpec, B: int = 1, *, image_size: int | None = None,
     if with_targets:
         batch["actions"] = torch.rand(B, spec.horizon, A, generator=g) * 2 - 1
         batch["action_mask"] = torch.ones(B, spec.horizon, dtype=torch.bool)
+        for name in spec.targets:  # a position in the points' box
+            batch[TARGET_PREFIX + name] = batch["point_cloud"][:, 0].clone()
     return batch
 
 

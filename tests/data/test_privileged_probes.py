@@ -156,7 +156,7 @@ def test_aux_points_readout_is_a_place_among_the_valid_points(monkeypatch):
     policy = aux_policy()
     loss, _ = policy(b, torch.Generator().manual_seed(3))
     loss.backward()  # label-free (weight 0): the head's loss trains the keypoint
-    assert policy.aux_point_mlp[0].weight.grad.abs().sum() > 0
+    assert policy.aux_point.score[0].weight.grad.abs().sum() > 0
     obs = {k: v for k, v in b.items() if k not in ("actions", "aux_target")}
     obs["point_mask"] = torch.zeros_like(obs["point_mask"])
     obs["point_mask"][:, 7] = True  # one valid point: the keypoint is that point
@@ -283,3 +283,18 @@ def test_aux_tf_feeds_the_head_the_true_position_in_training_and_the_readout_at_
         chunks.append(policy.eval().predict_action_chunk(obs, generator=torch.Generator().manual_seed(4)))
     torch.testing.assert_close(flows[0], flows[1])
     assert not torch.allclose(chunks[0], chunks[1])  # at test the head reads the readout
+
+
+def test_oracle_scores_an_incom_keypoint_run_on_its_own_key(demo_h5):
+    from incom.policies import make_policy
+    oracle = load("oracle")
+    plain = make_policy("incom", "tiny", **{"points.n_points": 64})
+    with pytest.raises(SystemExit, match="--reader keypoint scores an incom run trained with"):
+        oracle._reader("keypoint", plain, str(demo_h5))
+    policy = make_policy("incom", "tiny", **{"points.n_points": 64, "keypoint_target": "goal_pos_wrt_base"})
+    read, key, ds = oracle._reader("keypoint", policy.eval(), str(demo_h5))
+    assert key == "goal_pos_wrt_base" and ds.proprio_dim == ManiSkillH5Dataset([demo_h5]).proprio_dim
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    got = read(batch)
+    cloud = batch["point_cloud"]
+    assert got.shape == (2, 3) and ((got >= cloud.amin(1)) & (got <= cloud.amax(1))).all()

@@ -39,7 +39,8 @@ def dataset_kwargs(config, *, plans: bool = False, **kwargs) -> dict:
     cameras = spec.cameras if spec.needs_cameras else ()
     return {"history": spec.history, "horizon": spec.horizon, "cameras": cameras,
             "n_points": spec.cloud_points, "sampling": spec.sampling, "seed": getattr(config, "seed", 0),
-            **({"sample_plan": spec.sample_plan} if plans else {}), **kwargs}
+            **({"sample_plan": spec.sample_plan} if plans else {}),
+            **({"targets": spec.targets} if spec.targets else {}), **kwargs}
 
 
 def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: bool = False,
@@ -50,9 +51,10 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: boo
     History, horizon, cameras (none when the spec requires no camera field), the point count and point
     sampling come from ``config.batch_spec()``
     (``cloud_points``: the policy's ``n_points``, else 1024), the seed from ``config.seed``; extra keyword
-    arguments go to the dataset constructor. ``plans``: each sample also carries the index plan the policy
-    asks for (``spec.sample_plan``; made once per sample, kept in the sample cache), so a DataLoader must
-    batch them with ``spec.sample_plan.collate``; off by default, since ``default_collate`` cannot.
+    arguments go to the dataset constructor; a spec's privileged ``targets`` come as ``targets`` (h5 demos
+    only: LeRobot folders record none, a ValueError). ``plans``: each sample also carries the index plan the
+    policy asks for (``spec.sample_plan``; made once per sample, kept in the sample cache), so a DataLoader
+    must batch them with ``spec.sample_plan.collate``; off by default, since ``default_collate`` cannot.
     """
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
@@ -62,6 +64,10 @@ def make_dataset(paths: Sequence[str | Path] | str | Path, config, *, plans: boo
     if lerobot and len(lerobot) != len(paths):
         raise ValueError(f"cannot mix LeRobot folders {[str(p) for p in lerobot]} with h5 demos "
                          "in one dataset")
+    if lerobot and kwargs.get("targets"):
+        raise ValueError(f"the policy trains on the privileged {list(kwargs['targets'])}, which LeRobot "
+                         f"folders do not record ({[str(p) for p in lerobot]}); train it on simulated "
+                         ".h5 demos, or without the target")
     if lerobot:
         from incom.data.lerobot_v3 import LeRobotDataset  # another format's reader: import only when used
         parts = [LeRobotDataset(p, **kwargs) for p in paths]

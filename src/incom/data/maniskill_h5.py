@@ -28,7 +28,7 @@ import torch
 from torch.utils.data import Dataset
 from tqdm import tqdm
 
-from incom.batch import SamplePlanner
+from incom.batch import TARGET_PREFIX, SamplePlanner
 from incom.data.obs import DEFAULT_CAMERAS, convert_obs, is_privileged, resample_points, subset_generator
 from incom.data.stats import RunningStats, check_finite, load_stats, save_stats
 from incom.data.windows import PAD_MODES, EpisodeIndex, split_item, split_window, window_bounds
@@ -163,7 +163,9 @@ class ManiSkillH5Dataset(Dataset):
     (decoded, fused into a point cloud): a sample is a pure function of its index, so later epochs skip
     decoding and fusion; 0 turns it off. ``sample_plan`` (a ``BatchSpec.sample_plan``): each sample also
     carries the policy's index plan of its points, made once and cached with it (per epoch when its points
-    are redrawn); batch such samples with ``sample_plan.collate``.
+    are redrawn); batch such samples with ``sample_plan.collate``. ``targets``: privileged ``obs/extra`` keys
+    (e.g. ``goal_pos_wrt_base``) each sample also carries, flattened, as ``target/<key>`` (training targets,
+    never in the proprio); every episode must record them.
     """
 
     def __init__(self, paths: Sequence[str | Path], *, history: int = 8, horizon: int = 8,
@@ -171,7 +173,8 @@ class ManiSkillH5Dataset(Dataset):
                  min_episode_length: int = 1,
                  success_only: bool = False, pad: str = "last", cache_mb: float = 2048,
                  sample_cache_mb: float = 1024, default_root_pose: Sequence[float] | None = None,
-                 sampling: PointSampling | None = None, sample_plan: SamplePlanner | None = None):
+                 sampling: PointSampling | None = None, sample_plan: SamplePlanner | None = None,
+                 targets: Sequence[str] = ()):
         if history < 0 or horizon < 1 or n_points < 1:
             raise ValueError(f"need history >= 0, horizon >= 1, n_points >= 1; "
                              f"got {history}, {horizon}, {n_points}")
@@ -181,6 +184,7 @@ class ManiSkillH5Dataset(Dataset):
         self.history, self.horizon, self.n_points = history, horizon, n_points
         self.cameras, self.seed, self.pad = tuple(cameras), seed, pad
         self.sampling, self.sample_plan = sampling or PointSampling(), sample_plan
+        self.targets = tuple(targets)
         self.min_episode_length, self.success_only = max(1, min_episode_length), success_only
         self.default_root_pose = (None if default_root_pose is None
                                   else np.asarray(default_root_pose, np.float64))
@@ -261,6 +265,9 @@ class ManiSkillH5Dataset(Dataset):
                 steps[name] = d.shape[0]
                 layout[name] = d.shape[1:]
         extra = [(f"extra/{p}", obs["extra"][p].shape[0]) for p, _ in layout["extra"]]
+        for name in self.targets:
+            layout[f"target/{name}"] = self._target_shape(obs, name, where)
+            extra.append((f"extra/{name}", obs["extra"][name].shape[0]))
         for name, n in list(steps.items()) + extra:
             if n != T + 1:
                 raise ValueError(f"{where}: obs/{name} has {n} steps but there are {T} actions "
@@ -274,6 +281,17 @@ class ManiSkillH5Dataset(Dataset):
         if self.success_only and not self._succeeded(g, meta, where):
             return None
         return T
+
+    @staticmethod
+    def _target_shape(obs: h5py.Group, name: str, where: str) -> tuple:
+        """The per-step shape of the training target ``obs/extra/<name>``; a named error when it is absent."""
+        extra = obs.get("extra")
+        item = extra.get(name) if isinstance(extra, h5py.Group) else None
+        if not isinstance(item, h5py.Dataset):
+            present = sorted(extra.keys()) if isinstance(extra, h5py.Group) else []
+            raise ValueError(f"{where}: no obs/extra/{name} for the training target {name!r} "  # noqa: TRY004
+                             f"(obs/extra holds {present})")
+        return item.shape[1:]
 
     def _check_layout(self, layout: dict, where: str) -> None:
         if self._layout is None:
@@ -335,10 +353,12 @@ class ManiSkillH5Dataset(Dataset):
         if key not in self._members:
             g = self._file(ep.file)[ep.key]
             names = ["agent/qpos", "agent/qvel"] + [f"extra/{p}" for p, _ in self._layout["extra"]]
+            names += [f"extra/{name}" for name in self.targets]
             names += [f"sensor_{kind}/{cam}/{k}" for cam in self.cameras
                       for kind, k in (("data", "rgb"), ("data", "depth"), ("param", "intrinsic_cv"),
                                       ("param", "extrinsic_cv"))]
             members = {n: g["obs"][n] for n in names} | {"actions": g["actions"]}
+            members |= {TARGET_PREFIX + name: members.pop(f"extra/{name}") for name in self.targets}
             if ROOT_STATE in g:
                 members["root_state"] = g[ROOT_STATE]
             self._members[key] = {n: (d, d.chunks[0] if d.chunks and d.compression else 1)
@@ -353,7 +373,7 @@ class ManiSkillH5Dataset(Dataset):
     def _read_obs(self, ep: _Episode, t: int) -> dict:
         raw: dict = {}
         for name, (d, rows) in self._episode_members(ep).items():
-            if name in ("actions", "root_state"):
+            if name in ("actions", "root_state") or name.startswith(TARGET_PREFIX):
                 continue
             *parents, leaf = name.split("/")
             node = raw
@@ -413,6 +433,10 @@ class ManiSkillH5Dataset(Dataset):
         check_finite(sample["proprio"][None], "proprio (obs/agent, obs/extra)", episode, first_step=t)
         check_finite(chunk, "actions", episode, first_step=lo)
         sample.update(split_window(chunk, t, ep.length, self.history, self.horizon, pad=self.pad))
+        for name in self.targets:
+            key = TARGET_PREFIX + name
+            sample[key] = np.asarray(members[key][0][t], dtype=np.float32).reshape(-1)
+            check_finite(sample[key][None], f"obs/extra/{name}", episode, first_step=t)
         out = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sample.items()}
         out["episode_index"], out["step"] = torch.tensor(e), torch.tensor(t)
         return self._planned(out, where)

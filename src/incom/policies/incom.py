@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import torch
 from torch import nn
 
-from incom.batch import Batch, BatchSpec
+from incom.batch import TARGET_PREFIX, Batch, BatchSpec
 from incom.config import PolicyConfig, TypedConfig, ranged, replace
 from incom.geometry import PointSampling
 from incom.model.darm import DARM, DARMConfig
@@ -20,6 +20,7 @@ from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import PREDICTIONS, TIMES, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
+from incom.model.keypoint import UNIT, PointKeypoint
 from incom.model.point_plan import PointPlanner, batch_plan
 from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
 from incom.model.posenc import PositionEncoder
@@ -122,6 +123,12 @@ class InComConfig(PolicyConfig):
     lambda_scale: float = ranged(1.0, lo=0)
     lambda_align: float = ranged(0.01, lo=0)
     lambda_ent: float = ranged(0.1, lo=0)
+    # Training only: a privileged obs/extra key (MS-HAB's goal_pos_wrt_base, obj_pose_wrt_base: its first 3
+    # entries, the base-frame position) that a soft keypoint over the points (model/keypoint.py) learns to
+    # find, weighted keypoint_weight; the decoder reads the keypoint (detached) as a token of c and in its
+    # global vector. None = off. Inference needs only the points.
+    keypoint_target: str | None = None
+    keypoint_weight: float = ranged(1.0, lo=0, lo_open=True)
 
     def __post_init__(self):
         super().__post_init__()
@@ -151,7 +158,8 @@ class InComConfig(PolicyConfig):
                                    image_size=self.vision.image_size, n_points=p.n_points,
                                    sampling=p.sampling(),
                                    sample_plan=PointPlanner(p.voxel_size, p.max_tokens, p.token_select,
-                                                            p.near_levels, p.anchor_dims))
+                                                            p.near_levels, p.anchor_dims),
+                                   targets=(self.keypoint_target,) if self.keypoint_target else ())
 
 
 FETCH_TCP_XYZ = (30, 31, 32)  # Fetch's proprio: qpos 15, qvel 15, then tcp_pose_wrt_base (xyz, quaternion)
@@ -218,6 +226,11 @@ class InComPolicy(Policy):
                               global_cond=c.global_cond, adaln=c.adaln)
             self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature,
                                  c.flow_prediction, c.flow_samples, c.flow_draws, c.flow_time)
+        self.keypoint = PointKeypoint(c.points.use_rgb) if c.keypoint_target else None
+        self.keypoint_in = nn.Linear(3, D) if c.keypoint_target else None
+        # The demos' mean target, set by the first training batch: the head reads the keypoint from there.
+        self.register_buffer("keypoint_centre", torch.zeros(3) if c.keypoint_target else None)
+        self.register_buffer("keypoint_centred", torch.tensor(False) if c.keypoint_target else None)
         self.last_scale_weights: torch.Tensor | None = None
 
     # --- inputs --------------------------------------------------------------------------------------
@@ -267,8 +280,42 @@ class InComPolicy(Policy):
         cond = torch.cat(tokens + extra, dim=1)
         cond_mask = torch.cat(masks + extra_mask, dim=1)
         glob = self._global_vector(proprio, h)
-        return {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
-                "attn": attn}
+        enc = {"cond": cond, "cond_mask": cond_mask, "glob": glob, "w": w, "logits": logits, "align": align,
+               "attn": attn}
+        return enc if self.keypoint is None else self._with_keypoint(batch, enc)
+
+    def keypoint_position(self, batch: Batch) -> torch.Tensor:
+        """(B, 3) the soft keypoint (metres, base frame) of a prepared batch's points (keypoint_target)."""
+        if self.keypoint is None:
+            raise ValueError("this InCoM has no keypoint: its config sets no keypoint_target")
+        mask = batch.get("point_mask")
+        if mask is None:
+            mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
+        rgb = batch["point_rgb"].float() if self.keypoint.use_rgb else None
+        return self.keypoint(batch["point_cloud"].float(), rgb, mask)
+
+    def _with_keypoint(self, batch: Batch, enc: dict) -> dict:
+        """``enc`` with the keypoint and its token appended to c (and added to the global vector); the head's
+        copy is detached, so only the keypoint loss trains it."""
+        kp = self.keypoint_position(batch)
+        fed = self.keypoint_in((kp.detach() - self.keypoint_centre) / UNIT)
+        cond = torch.cat((enc["cond"], fed[:, None]), 1)
+        cond_mask = torch.cat((enc["cond_mask"], enc["cond_mask"][:, :1].new_ones(len(kp), 1)), 1)
+        glob = None if enc["glob"] is None else enc["glob"] + fed
+        return {**enc, "cond": cond, "cond_mask": cond_mask, "glob": glob, "keypoint": kp}
+
+    def _keypoint_target(self, batch: Batch) -> torch.Tensor:
+        """(B, 3) the batch's privileged position; the first training batch also sets the keypoint centre."""
+        key = TARGET_PREFIX + self.config.keypoint_target
+        target = batch[key].float()
+        if target.shape[1] < 3:
+            raise ValueError(f"batch[{key!r}] has {target.shape[1]} entries; a keypoint target starts with "
+                             "a base-frame xyz position")
+        target = target[:, :3]
+        if self.training and not bool(self.keypoint_centred):
+            self.keypoint_centre.copy_(target.mean(0))
+            self.keypoint_centred.fill_(True)
+        return target
 
     def voxel_tokens(self, batch: Batch) -> list[TokenSet]:
         """The sparse encoder's [S, M, D] token sets of the batch's points (the voxels that reach c), through
@@ -321,6 +368,7 @@ class InComPolicy(Policy):
             from incom.data.augment import random_shift  # incom.data pulls in h5py; policies load without it
             batch = random_shift(batch, c.image_shift, generator)
         norm = self._normalized(batch)
+        kp_target = None if self.keypoint is None else self._keypoint_target(batch)
         enc = self.encode(batch, norm)
         target = self.normalizer.normalize_action(batch["actions"].float())
         flow, logs = self.head.loss(enc["cond"], enc["cond_mask"], target, batch.get("action_mask"),
@@ -339,6 +387,11 @@ class InComPolicy(Policy):
             total = total + c.lambda_align * enc["align"]
             logs["loss/align"] = enc["align"].detach()
             logs["align/sinkhorn_err"] = self.fusion.sinkhorn_err
+        if kp_target is not None:
+            err = enc["keypoint"] - kp_target
+            l_kp = (err / UNIT).pow(2).mean()
+            total = total + c.keypoint_weight * l_kp
+            logs["loss/keypoint"], logs["keypoint/error_m"] = l_kp.detach(), err.detach().norm(dim=-1).mean()
         logs["loss/total"] = total.detach()
         logs["w_t"] = enc["w"].detach()
         return total, logs

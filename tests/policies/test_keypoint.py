@@ -1,0 +1,121 @@
+"""InCoM's soft keypoint (``keypoint_target``): a training-only privileged target, read from the points."""
+
+import pytest
+import torch
+
+from incom.model.keypoint import UNIT, PointKeypoint
+from incom.policies import Policy, make_policy
+from incom.testing import random_batch
+
+MICRO = {"dim": 64, "decoder_blocks": 2, "decoder_heads": 4, "vision.hidden_size": 48, "vision.num_heads": 2,
+         "vision.num_layers": 3, "vision.levels": (1, 2, 3), "vision.image_size": 28,
+         "points.channels": (8, 16, 32), "points.max_tokens": 32, "points.voxel_size": 0.1}
+
+KEY = "goal_pos_wrt_base"
+TARGET = f"target/{KEY}"
+
+
+def policy(**kw):
+    torch.manual_seed(0)
+    return make_policy("incom", "tiny", **{**MICRO, "keypoint_target": KEY, **kw})
+
+
+def batch(seed=0, **kw):
+    b = random_batch(4, S=37, img=28, N=128, seed=seed, **kw)
+    if kw.get("with_targets", True):
+        b[TARGET] = b["point_cloud"][:, 3].clone()  # a point of each cloud
+    return b
+
+
+def test_the_keypoint_is_a_weighted_mean_of_valid_points():
+    kp = PointKeypoint()
+    xyz, rgb = torch.rand(2, 5, 3), torch.rand(2, 5, 3)
+    mask = torch.tensor([[True, False, False, False, False], [True] * 5])
+    out = kp(xyz, rgb, mask)
+    assert torch.allclose(out[0], xyz[0, 0])  # one valid point: the keypoint is that point
+    lo, hi = xyz[1].min(0).values, xyz[1].max(0).values
+    assert ((out[1] >= lo) & (out[1] <= hi)).all()
+
+
+def test_forward_adds_the_weighted_keypoint_loss_and_centres_on_the_first_batch():
+    p = policy(keypoint_weight=2.0)
+    b = batch()
+    loss, logs = p(b)
+    assert torch.allclose(p.keypoint_centre, b[TARGET].mean(0)) and bool(p.keypoint_centred)
+    prepared = p.prepare_batch(b, train=True)
+    kp = p.keypoint_position(prepared)
+    want = ((kp - b[TARGET]) / UNIT).pow(2).mean()
+    assert torch.allclose(logs["loss/keypoint"], want, atol=1e-6)
+    assert torch.allclose(logs["keypoint/error_m"], (kp - b[TARGET]).norm(dim=-1).mean(), atol=1e-6)
+    rest = logs["loss/flow"] + logs["loss/scale"] + 0.01 * logs["loss/align"]
+    assert torch.allclose(loss, rest + 2.0 * want, atol=1e-5)
+    p(batch(seed=1))
+    assert torch.allclose(p.keypoint_centre, b[TARGET].mean(0))  # set once
+
+
+def test_only_the_keypoint_loss_trains_the_keypoint():
+    """The head reads a detached copy: the keypoint's gradient is its own loss's alone."""
+    p = policy()
+    b = batch()
+    loss, _ = p(b)
+    loss.backward()
+    got = [q.grad.clone() for q in p.keypoint.parameters()]
+    p.zero_grad()
+    kp = p.keypoint_position(p.prepare_batch(b, train=True))
+    ((kp - b[TARGET]) / UNIT).pow(2).mean().backward()
+    for g, q in zip(got, p.keypoint.parameters()):
+        assert torch.allclose(g, q.grad, atol=1e-6)
+    assert p.keypoint_in.weight.grad is None  # that second loss never reached the head's copy
+
+
+def test_the_head_reads_the_keypoint_as_a_token_and_in_its_global_vector():
+    p = policy().eval()
+    obs = p.prepare_batch(batch(with_targets=False))
+    enc = p.encode(obs, p._normalized(obs), with_losses=False)
+    fed = p.keypoint_in((p.keypoint_position(obs) - p.keypoint_centre) / UNIT)
+    assert torch.allclose(enc["cond"][:, -1], fed) and enc["cond_mask"][:, -1].all()
+    keypoint, p.keypoint = p.keypoint, None
+    plain = p.encode(obs, p._normalized(obs), with_losses=False)
+    p.keypoint = keypoint
+    assert enc["cond"].shape[1] == plain["cond"].shape[1] + 1
+    assert torch.allclose(enc["glob"], plain["glob"] + fed, atol=1e-6)
+    assert torch.isfinite(p.predict_action_chunk(batch(with_targets=False))).all()
+
+
+def test_training_needs_the_target_and_inference_does_not():
+    p = policy()
+    b = batch()
+    del b[TARGET]
+    with pytest.raises(ValueError, match="missing the training target 'target/goal_pos_wrt_base'"):
+        p(b)
+    p.eval()
+    assert torch.isfinite(p.predict_action_chunk(batch(with_targets=False))).all()
+
+
+@pytest.mark.parametrize("corrupt, match", [(lambda t: t[:, :2], "has 2 entries"),
+                                            (lambda t: t[:, 0], r"\(B, K\) floating-point"),
+                                            (lambda t: t.fill_(float("nan")), "NaN")])
+def test_a_bad_target_names_itself(corrupt, match):
+    b = batch()
+    b[TARGET] = corrupt(b[TARGET])
+    with pytest.raises(ValueError, match=match):
+        policy()(b)
+
+
+def test_the_keypoint_and_its_centre_survive_save_and_load(tmp_path):
+    p = policy()
+    p(batch())
+    p.save(tmp_path / "p")
+    loaded = Policy.load(tmp_path / "p")
+    assert loaded.config.keypoint_target == KEY
+    assert torch.equal(loaded.keypoint_centre, p.keypoint_centre) and bool(loaded.keypoint_centred)
+    obs = p.prepare_batch(batch(with_targets=False))
+    assert torch.equal(loaded.keypoint_position(obs), p.keypoint_position(obs))
+
+
+def test_an_incom_without_a_target_has_no_keypoint():
+    p = make_policy("incom", "tiny", **MICRO)
+    assert p.keypoint is None and "keypoint_centre" not in p.state_dict()
+    assert p.config.batch_spec().targets == ()
+    with pytest.raises(ValueError, match="no keypoint_target"):
+        p.keypoint_position(batch())
