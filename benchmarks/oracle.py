@@ -289,23 +289,45 @@ def score(argv: list[str]) -> int:
     a = p.parse_args(argv)
     if a.reader == "aux" and AUX_WEIGHT is None:
         raise SystemExit("score reads an incom_aux run's readout: give --aux W before it, or --reader colour")
-    from probe_position import object_xy, on_table, r2, trained_policy
-    from torch.utils.data import DataLoader, Subset
+    from probe_position import object_xy, trained_policy
     policy = trained_policy(a.run)
     read, key, ds = _reader(a.reader, policy, a.data)
     xyz, _, grasped = object_xy(ds, key)
-    held = key == "goal_pos_wrt_base"  # place: the goal matters while held; pick: before the grasp
+    pred, rows, qpos = read_frames(read, ds, scored_frames(ds, key, grasped, a.stride),
+                                   fresh=a.reader == "colour")
+    readout = {"colour": "colour detector", "keypoint": f"keypoint_target={key}"}.get(
+        a.reader, "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)")
+    print_scores(f"{a.run} on {a.data}", key, xyz, pred, rows, qpos, readout)
+    return 0
+
+
+def scored_frames(ds, key: str, grasped: dict, stride: int) -> list[int]:
+    """Every ``stride``-th frame while the position matters: place's goal while held, pick's object before
+    the grasp."""
+    held = key == "goal_pos_wrt_base"
     frames = [(i, *ds.index.locate(i)) for i in range(len(ds))]
-    index = [i for i, e, t in frames if t % a.stride == 0 and grasped[e][t] == held]
+    return [i for i, e, t in frames if t % stride == 0 and grasped[e][t] == held]
+
+
+def read_frames(read, ds, index: list[int], fresh: bool = False):
+    """``read``'s xy estimate of ``ds``'s frames ``index``, their (episode, step) and base pose (qpos x, y,
+    yaw); ``fresh``: a colour reader's last estimate is dropped between batches (several episodes)."""
+    from torch.utils.data import DataLoader, Subset
     pred, rows, qpos = [], [], []
     with torch.no_grad():
         for batch in DataLoader(Subset(ds, index), batch_size=32):
-            if a.reader == "colour":
-                read.last = None  # frames of several episodes: no estimate carries over (NaN: none found)
+            if fresh:
+                read.last = None  # NaN where none is found: no estimate carries over
             pred.append(read(batch)[:, :2].numpy())
             rows += list(zip(batch["episode_index"].tolist(), batch["step"].tolist()))
             qpos.append(batch["proprio"][:, :3].numpy())  # Fetch's proprio starts with qpos: base x, y, yaw
-    pred, qpos = np.concatenate(pred).astype(np.float64), np.concatenate(qpos).astype(np.float64)
+    return np.concatenate(pred).astype(np.float64), rows, np.concatenate(qpos).astype(np.float64)
+
+
+def print_scores(title: str, key: str, xyz: dict, pred, rows, qpos, readout: str) -> None:
+    """The readout's error beside the blind bound (the scored scenes' mean place on the table, put in the
+    base frame through each frame's base pose), overall and by the position's distance from the base."""
+    from probe_position import on_table, r2
     y = np.stack([xyz[e][t][:2] for e, t in rows]).astype(np.float64)
     world = on_table(y, qpos)
     blind = to_base(np.broadcast_to(world.mean(0), world.shape), qpos)
@@ -313,13 +335,11 @@ def score(argv: list[str]) -> int:
     if missing.any():
         print(f"{missing.mean():.1%} of frames show no point of the disc's colour: scored at the blind guess")
         pred[missing] = blind[missing]
-    print(f"{a.run} on {a.data}: {len({e for e, _ in rows})} episodes, {len(y)} frames, {key}; on the "
+    print(f"{title}: {len({e for e, _ in rows})} episodes, {len(y)} frames, {key}; on the "
           f"table it spreads {world.std(0)[0] * 100:.1f} / {world.std(0)[1] * 100:.1f} cm (x / y std)")
     print("| readout | R² x, base frame | R² y | R² on the table (world xy) | xy error, median cm | 90th % |")
     print("|---|---|---|---|---|---|")
     errors = {}
-    readout = {"colour": "colour detector", "keypoint": f"keypoint_target={key}"}.get(
-        a.reader, "aux keypoint (points)" if AUX_POINTS else "aux head (voxel tokens)")
     for name, guess in ((readout, pred), ("blind: the mean place on the table", blind)):
         errors[name] = err = np.linalg.norm(guess - y, axis=1) * 100
         rx, ry = r2(y, guess)
@@ -332,7 +352,6 @@ def score(argv: list[str]) -> int:
         band = (far >= lo) & (far < hi)
         cells = " | ".join(f"{np.median(e[band]):.1f}" if band.any() else "" for e in errors.values())
         print(f"| {lo:g}-{hi:g} m | {band.sum()} | {cells} |")
-    return 0
 
 
 def _reader(kind: str, policy, data: str):

@@ -2,6 +2,7 @@
 
 import functools
 import importlib.util
+import sys
 from pathlib import Path
 
 import h5py
@@ -16,8 +17,14 @@ BENCH = Path(__file__).parents[2] / "benchmarks"
 
 @functools.cache  # once per process: oracle.py registers a policy, which a second copy could not
 def load(name: str):
+    """A benchmarks/ script as the module ``name``, registered so that the scripts' own imports of each
+    other (``import oracle``) find this copy."""
+    if str(BENCH) not in sys.path:
+        sys.path.append(str(BENCH))
+    if name in sys.modules:
+        return sys.modules[name]
     spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
+    module = sys.modules[name] = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
 
@@ -298,3 +305,17 @@ def test_oracle_scores_an_incom_keypoint_run_on_its_own_key(demo_h5):
     got = read(batch)
     cloud = batch["point_cloud"]
     assert got.shape == (2, 3) and ((got >= cloud.amin(1)) & (got <= cloud.amax(1))).all()
+
+
+def test_keypoint_probe_learns_a_point_of_its_own_colour():
+    probe = load("keypoint_probe")
+    g = torch.Generator().manual_seed(0)
+    xyz, rgb = torch.rand(64, 32, 3, generator=g) * 2, torch.rand(64, 32, 3, generator=g) * 0.5
+    which = torch.randint(32, (64,), generator=g)
+    rgb[torch.arange(64), which] = torch.tensor([0.9, 0.1, 0.1])  # the one red point of each cloud
+    frames = {"point_cloud": xyz, "point_rgb": rgb, "point_mask": torch.ones(64, 32, dtype=torch.bool),
+              "target/x": xyz[torch.arange(64), which]}
+    kp = probe.train(frames, "target/x", steps=300, batch_size=16, lr=1e-2, seed=0)
+    with torch.no_grad():
+        err = (kp(xyz, rgb, frames["point_mask"]) - frames["target/x"]).norm(dim=-1)
+    assert err.median() < 0.05  # the clouds spread over 2 m

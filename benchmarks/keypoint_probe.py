@@ -1,0 +1,93 @@
+"""Can InCoM's soft keypoint find a privileged position in the cloud, on unseen scenes? Minutes, no policy.
+
+    python benchmarks/keypoint_probe.py --data DEMOS --heldout HELDOUT --key obj_pose_wrt_base \
+        --set points.min_z=0.05 --set points.sampler=fps [--steps 2400 --batch-size 16 --lr 3e-4 --stride 5]
+
+An InCoM run's keypoint (``--set keypoint_target=KEY``) is trained by its own loss alone (the head reads a
+detached copy), so the ``PointKeypoint`` trained by itself on the same point path, loss and batch size is a
+screen for what the run's keypoint will learn, before a closed-loop run. Trains on every ``--stride``-th frame
+of ``--data`` (all frames, as the policy does; the frames are loaded once), then scores ``--heldout``'s frames
+while the position matters (oracle.py score's table: the error beside the blind bound, by distance).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import oracle
+import torch
+from probe_position import object_xy
+from torch.utils.data import DataLoader, Subset
+from tqdm import tqdm
+
+from incom.batch import TARGET_PREFIX
+from incom.config import parse_overrides, replace
+from incom.data import make_dataset
+from incom.model.keypoint import UNIT, PointKeypoint
+from incom.policies import policy_class
+
+FIELDS = ("point_cloud", "point_rgb", "point_mask")
+
+
+def load_frames(ds, index: list[int], key: str) -> dict[str, torch.Tensor]:
+    """The frames' points, colours, mask and target position, stacked (the point path runs once each)."""
+    parts: dict[str, list] = {k: [] for k in (*FIELDS, key)}
+    for batch in tqdm(DataLoader(Subset(ds, index), batch_size=32), desc="frames", unit="batch"):
+        for k, values in parts.items():
+            values.append(batch[k])
+    return {k: torch.cat(v) for k, v in parts.items()}
+
+
+def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int) -> PointKeypoint:
+    """The keypoint's loss as InCoM computes it (squared error in 10 cm units) on random batches."""
+    torch.manual_seed(seed)
+    kp = PointKeypoint()
+    opt = torch.optim.Adam(kp.parameters(), lr=lr)
+    n = len(frames[key])
+    bar = tqdm(range(steps), desc="keypoint", unit="step")
+    for step in bar:
+        i = torch.randint(n, (batch_size,))
+        pos = kp(frames["point_cloud"][i].float(), frames["point_rgb"][i].float(), frames["point_mask"][i])
+        loss = ((pos - frames[key][i, :3]) / UNIT).pow(2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 100 == 0:
+            bar.set_postfix(loss=f"{loss.item():.3f}")
+    return kp.eval()
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", required=True)
+    p.add_argument("--heldout", required=True)
+    p.add_argument("--key", required=True, help="privileged obs/extra key, e.g. obj_pose_wrt_base")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="the tiny preset's point path, as incom train --set")
+    p.add_argument("--steps", type=int, default=2400)
+    p.add_argument("--batch-size", type=int, default=16)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--stride", type=int, default=5)
+    p.add_argument("--seed", type=int, default=1)
+    a = p.parse_args()
+    config = replace(policy_class("incom").preset_config("tiny"),
+                     **{**parse_overrides(a.set), "keypoint_target": a.key})
+    key = TARGET_PREFIX + a.key
+    ds = make_dataset([a.data], config)
+    index = [i for i in range(len(ds)) if ds.index.locate(i)[1] % a.stride == 0]
+    kp = train(load_frames(ds, index, key), key, a.steps, a.batch_size, a.lr, a.seed)
+    held = make_dataset([a.heldout], config)
+    xyz, _, grasped = object_xy(held, a.key)
+
+    def read(b):
+        return kp(b["point_cloud"].float(), b["point_rgb"].float(), b["point_mask"])
+
+    pred, rows, qpos = oracle.read_frames(read, held, oracle.scored_frames(held, a.key, grasped, a.stride))
+    print(f"\ntrained on {len(index)} frames of {a.data} ({a.steps} x {a.batch_size}, lr {a.lr}, "
+          f"seed {a.seed}; --set {' '.join(a.set) or '(preset)'})")
+    oracle.print_scores(f"PointKeypoint on {a.heldout}", a.key, xyz, pred, rows, qpos, f"keypoint ({a.key})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
