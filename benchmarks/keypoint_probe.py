@@ -38,10 +38,11 @@ def load_frames(ds, index: list[int], key: str) -> dict[str, torch.Tensor]:
     return {k: torch.cat(v) for k, v in parts.items()}
 
 
-def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int) -> PointKeypoint:
+def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int,
+          context: bool = False) -> PointKeypoint:
     """The keypoint's loss as InCoM computes it (squared error in 10 cm units) on random batches."""
     torch.manual_seed(seed)
-    kp = PointKeypoint()
+    kp = PointKeypoint(context=context)
     opt = torch.optim.Adam(kp.parameters(), lr=lr)
     n = len(frames[key])
     bar = tqdm(range(steps), desc="keypoint", unit="step")
@@ -69,23 +70,29 @@ def main() -> int:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--context", nargs="+", choices=("off", "on"), default=["off"],
+                   help="keypoint_context values to train, each on the same loaded frames")
     a = p.parse_args()
     config = replace(policy_class("incom").preset_config("tiny"),
                      **{**parse_overrides(a.set), "keypoint_target": a.key})
     key = TARGET_PREFIX + a.key
     ds = make_dataset([a.data], config)
     index = [i for i in range(len(ds)) if ds.index.locate(i)[1] % a.stride == 0]
-    kp = train(load_frames(ds, index, key), key, a.steps, a.batch_size, a.lr, a.seed)
+    frames = load_frames(ds, index, key)
     held = make_dataset([a.heldout], config)
     xyz, _, grasped = object_xy(held, a.key)
+    scored = oracle.scored_frames(held, a.key, grasped, a.stride)
+    for context in a.context:
+        kp = train(frames, key, a.steps, a.batch_size, a.lr, a.seed, context == "on")
 
-    def read(b):
-        return kp(b["point_cloud"].float(), b["point_rgb"].float(), b["point_mask"])
+        def read(b, kp=kp):
+            return kp(b["point_cloud"].float(), b["point_rgb"].float(), b["point_mask"])
 
-    pred, rows, qpos = oracle.read_frames(read, held, oracle.scored_frames(held, a.key, grasped, a.stride))
-    print(f"\ntrained on {len(index)} frames of {a.data} ({a.steps} x {a.batch_size}, lr {a.lr}, "
-          f"seed {a.seed}; --set {' '.join(a.set) or '(preset)'})")
-    oracle.print_scores(f"PointKeypoint on {a.heldout}", a.key, xyz, pred, rows, qpos, f"keypoint ({a.key})")
+        pred, rows, qpos = oracle.read_frames(read, held, scored)
+        print(f"\nkeypoint_context={context}: trained on {len(index)} frames of {a.data} ({a.steps} x "
+              f"{a.batch_size}, lr {a.lr}, seed {a.seed}; --set {' '.join(a.set) or '(preset)'})")
+        oracle.print_scores(f"PointKeypoint on {a.heldout}", a.key, xyz, pred, rows, qpos,
+                            f"keypoint ({a.key}, context {context})")
     return 0
 
 

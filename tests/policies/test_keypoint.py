@@ -37,6 +37,39 @@ def test_the_keypoint_is_a_weighted_mean_of_valid_points():
     assert ((out[1] >= lo) & (out[1] <= hi)).all()
 
 
+@pytest.mark.parametrize("context", [False, True])
+def test_padding_points_change_nothing(context):
+    torch.manual_seed(0)
+    kp = PointKeypoint(context=context)
+    xyz, rgb = torch.rand(2, 6, 3), torch.rand(2, 6, 3)
+    mask = torch.tensor([[True] * 4 + [False] * 2] * 2)
+    moved_xyz, moved_rgb = xyz.clone(), rgb.clone()
+    moved_xyz[:, 4:], moved_rgb[:, 4:] = 50.0, 1.0  # far and bright, but padding
+    assert torch.allclose(kp(xyz, rgb, mask), kp(moved_xyz, moved_rgb, mask))
+
+
+def test_with_context_a_points_weight_depends_on_the_rest_of_the_scene():
+    torch.manual_seed(0)
+    kp = PointKeypoint(context=True)
+    xyz, rgb = torch.rand(1, 5, 3), torch.rand(1, 5, 3)
+    other = xyz.clone()
+    other[0, 4] += 1.0  # one point moves: every point's score sees it through the pooled features
+    feats = torch.cat(((rgb - 0.5) * 4, xyz / 2), -1)
+    moved = torch.cat(((rgb - 0.5) * 4, other / 2), -1)
+    scores = [kp.score(torch.cat((loc, loc.amax(1, keepdim=True).expand_as(loc)), -1))[0, :4, 0]
+              for loc in (kp.local(feats), kp.local(moved))]
+    assert not torch.allclose(*scores)
+
+
+def test_a_context_keypoint_trains_and_reloads(tmp_path):
+    p = policy(keypoint_context=True)
+    loss, logs = p(batch())
+    assert torch.isfinite(loss) and "loss/keypoint" in logs
+    p.save(tmp_path / "p")
+    obs = p.prepare_batch(batch(with_targets=False))
+    assert torch.equal(Policy.load(tmp_path / "p").keypoint_position(obs), p.keypoint_position(obs))
+
+
 def test_forward_adds_the_weighted_keypoint_loss_and_centres_on_the_first_batch():
     p = policy(keypoint_weight=2.0)
     b = batch()

@@ -15,17 +15,30 @@ UNIT = 0.1  # m: the keypoint's loss and the head's copy of it are in units of 1
 
 class PointKeypoint(nn.Module):
     """(points, colours, mask) -> (B, 3) soft keypoint. Inputs are scaled to about unit range (colours
-    (rgb - 0.5) * 4, positions / 2 m): raw colours beside metres learnt the place_wide disc ~4x slower."""
+    (rgb - 0.5) * 4, positions / 2 m): raw colours beside metres learnt the place_wide disc ~4x slower.
+    ``context``: each point is scored from its own features and the cloud's max-pooled ones (PointNet's
+    segmentation head), so a score can depend on the rest of the scene (which of two boxes, where the table
+    is); without it a point is scored alone, which suffices for a uniquely coloured target."""
 
-    def __init__(self, use_rgb: bool = True, hidden: int = 64):
+    def __init__(self, use_rgb: bool = True, hidden: int = 64, context: bool = False):
         super().__init__()
-        self.use_rgb = use_rgb
-        self.score = nn.Sequential(nn.Linear(6 if use_rgb else 3, hidden), nn.GELU(),
-                                   nn.Linear(hidden, hidden), nn.GELU(), nn.Linear(hidden, 1))
+        self.use_rgb, self.context = use_rgb, context
+        width = 6 if use_rgb else 3
+        if context:
+            self.local = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden),
+                                       nn.GELU())
+            self.score = nn.Sequential(nn.Linear(2 * hidden, hidden), nn.GELU(), nn.Linear(hidden, 1))
+        else:
+            self.score = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden),
+                                       nn.GELU(), nn.Linear(hidden, 1))
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor | None, mask: torch.Tensor) -> torch.Tensor:
         feats = xyz / 2
         if self.use_rgb:
             feats = torch.cat(((rgb - 0.5) * 4, feats), -1)
+        if self.context:
+            local = self.local(feats)
+            scene = local.masked_fill(~mask[..., None], float("-inf")).amax(1, keepdim=True)
+            feats = torch.cat((local, scene.expand_as(local)), -1)
         weights = self.score(feats)[..., 0].masked_fill(~mask, float("-inf")).softmax(-1)
         return (weights[..., None] * xyz).sum(1)
