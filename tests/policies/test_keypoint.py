@@ -37,10 +37,10 @@ def test_the_keypoint_is_a_weighted_mean_of_valid_points():
     assert ((out[1] >= lo) & (out[1] <= hi)).all()
 
 
-@pytest.mark.parametrize("context", [False, True])
-def test_padding_points_change_nothing(context):
+@pytest.mark.parametrize("context, fourier", [(False, 0), (True, 0), (True, 4)])
+def test_padding_points_change_nothing(context, fourier):
     torch.manual_seed(0)
-    kp = PointKeypoint(context=context)
+    kp = PointKeypoint(context=context, fourier=fourier)
     xyz, rgb = torch.rand(2, 6, 3), torch.rand(2, 6, 3)
     mask = torch.tensor([[True] * 4 + [False] * 2] * 2)
     moved_xyz, moved_rgb = xyz.clone(), rgb.clone()
@@ -61,8 +61,15 @@ def test_with_context_a_points_weight_depends_on_the_rest_of_the_scene():
     assert not torch.allclose(*scores)
 
 
+def test_fourier_features_are_sin_and_cos_of_the_position_at_each_period():
+    kp = PointKeypoint(use_rgb=False, fourier=3)
+    assert kp.score[0].in_features == 3 + 18
+    periods = 2 * torch.pi / kp.freqs
+    assert torch.allclose(periods, torch.tensor([0.05, 0.05 ** 0.5 * 8 ** 0.5, 8.0]), rtol=1e-5)
+
+
 def test_a_context_keypoint_trains_and_reloads(tmp_path):
-    p = policy(keypoint_context=True)
+    p = policy(keypoint_context=True, keypoint_fourier=2)
     loss, logs = p(batch())
     assert torch.isfinite(loss) and "loss/keypoint" in logs
     p.save(tmp_path / "p")

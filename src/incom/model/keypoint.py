@@ -7,6 +7,8 @@ the answer is a place in metres by construction and no token cap stands between 
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
@@ -18,12 +20,16 @@ class PointKeypoint(nn.Module):
     (rgb - 0.5) * 4, positions / 2 m): raw colours beside metres learnt the place_wide disc ~4x slower.
     ``context``: each point is scored from its own features and the cloud's max-pooled ones (PointNet's
     segmentation head), so a score can depend on the rest of the scene (which of two boxes, where the table
-    is); without it a point is scored alone, which suffices for a uniquely coloured target."""
+    is); without it a point is scored alone, which suffices for a uniquely coloured target. ``fourier``: the
+    position also enters as sin/cos at this many periods from 0.05 to 8 m (PositionEncoder's), so a score can
+    pick out a narrow band (a few cm above the table) without large weights."""
 
-    def __init__(self, use_rgb: bool = True, hidden: int = 64, context: bool = False):
+    def __init__(self, use_rgb: bool = True, hidden: int = 64, context: bool = False, fourier: int = 0):
         super().__init__()
         self.use_rgb, self.context = use_rgb, context
-        width = 6 if use_rgb else 3
+        periods = torch.logspace(math.log10(0.05), math.log10(8.0), fourier)
+        self.register_buffer("freqs", 2 * math.pi / periods, persistent=False)
+        width = (6 if use_rgb else 3) + 6 * fourier
         if context:
             self.local = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden),
                                        nn.GELU())
@@ -34,6 +40,9 @@ class PointKeypoint(nn.Module):
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor | None, mask: torch.Tensor) -> torch.Tensor:
         feats = xyz / 2
+        if len(self.freqs):
+            ang = (xyz.unsqueeze(-1) * self.freqs).flatten(-2)
+            feats = torch.cat((feats, ang.sin(), ang.cos()), -1)
         if self.use_rgb:
             feats = torch.cat(((rgb - 0.5) * 4, feats), -1)
         if self.context:

@@ -130,6 +130,7 @@ class InComConfig(PolicyConfig):
     keypoint_target: str | None = None
     keypoint_weight: float = ranged(1.0, lo=0, lo_open=True)
     keypoint_context: bool = False  # each point scored with the cloud's pooled features too (PointKeypoint)
+    keypoint_fourier: int = ranged(0, lo=0)  # sin/cos position features at this many periods (PointKeypoint)
 
     def __post_init__(self):
         super().__post_init__()
@@ -227,8 +228,8 @@ class InComPolicy(Policy):
                               global_cond=c.global_cond, adaln=c.adaln)
             self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature,
                                  c.flow_prediction, c.flow_samples, c.flow_draws, c.flow_time)
-        self.keypoint = (PointKeypoint(c.points.use_rgb, context=c.keypoint_context) if c.keypoint_target
-                         else None)
+        self.keypoint = (PointKeypoint(c.points.use_rgb, context=c.keypoint_context,
+                                       fourier=c.keypoint_fourier) if c.keypoint_target else None)
         self.keypoint_in = nn.Linear(3, D) if c.keypoint_target else None
         # The demos' mean target, set by the first training batch: the head reads the keypoint from there.
         self.register_buffer("keypoint_centre", torch.zeros(3) if c.keypoint_target else None)
