@@ -82,12 +82,16 @@ def build_scheduler(optimizer: torch.optim.Optimizer, steps: int, warmup: int = 
 
 
 def make_optimizer(params, lr: float) -> torch.optim.Optimizer:
-    """Adam (the paper's): the fused update (one kernel for all of it) on CPU and CUDA, where torch has
-    one, else multi-tensor (foreach); same arithmetic, same state dict."""
-    params = list(params)
-    if params and all(p.device.type in ("cpu", "cuda") for p in params):
-        return torch.optim.Adam(params, lr=lr, fused=True)
-    return torch.optim.Adam(params, lr=lr, foreach=True)
+    """Adam (the paper's) over parameters or param groups (``Policy.optimizer_groups``): the fused update
+    (one kernel for all of it) on CPU and CUDA, where torch has one, else multi-tensor (foreach); same
+    arithmetic, same state dict."""
+    groups = list(params)
+    if groups and not isinstance(groups[0], dict):
+        groups = [{"params": groups}]
+    tensors = [p for g in groups for p in g["params"]]
+    if tensors and all(p.device.type in ("cpu", "cuda") for p in tensors):
+        return torch.optim.Adam(groups, lr=lr, fused=True)
+    return torch.optim.Adam(groups, lr=lr, foreach=True)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -336,8 +340,7 @@ def main(args: argparse.Namespace) -> int:
     if state is None:
         policy = _match_dataset(policy, dataset, args, acc)
         policy.set_normalization(dataset.stats())
-    params = [p for p in policy.parameters() if p.requires_grad]
-    optimizer = make_optimizer(params, args.lr)
+    optimizer = make_optimizer(policy.optimizer_groups(args.lr), args.lr)
     scheduler = build_scheduler(optimizer, args.steps, args.warmup)
     ema = _make_ema(policy, args.ema)
     meta = {"seed": args.seed, "n": len(dataset), "batch_size": args.batch_size}

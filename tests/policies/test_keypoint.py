@@ -159,3 +159,20 @@ def test_an_incom_without_a_target_has_no_keypoint():
     assert p.config.batch_spec().targets == ()
     with pytest.raises(ValueError, match="no keypoint_target"):
         p.keypoint_position(batch())
+
+
+def test_the_keypoint_gets_its_own_learning_rate_through_the_schedule():
+    from incom.train import build_scheduler, make_optimizer
+    p = policy(keypoint_lr_scale=10.0)
+    groups = p.optimizer_groups(1e-3)
+    ids = [id(q) for g in groups for q in g["params"]]
+    assert sorted(ids) == sorted(id(q) for q in p.parameters() if q.requires_grad)  # each once
+    assert {id(q) for q in groups[1]["params"]} == {id(q) for q in p.keypoint.parameters()}
+    opt = make_optimizer(groups, 1e-3)
+    sched = build_scheduler(opt, 100, 10)
+    for _ in range(20):
+        opt.step()
+        sched.step()
+    low, high = (g["lr"] for g in opt.param_groups)
+    assert 0 < low < 1e-3 and high == pytest.approx(10 * low)
+    assert len(policy().optimizer_groups(1e-3)) == 1

@@ -123,6 +123,10 @@ class Policy(nn.Module, ABC):
     def device(self) -> torch.device:
         return next(self.parameters()).device
 
+    def optimizer_groups(self, lr: float) -> list[dict]:
+        """The trainable parameters as optimiser param groups at ``lr`` (a policy may give a part its own)."""
+        return [{"params": [p for p in self.parameters() if p.requires_grad], "lr": lr}]
+
     def set_normalization(self, stats: dict) -> None:
         self.normalizer.fit(stats, self.layout)
 

@@ -131,6 +131,9 @@ class InComConfig(PolicyConfig):
     keypoint_weight: float = ranged(1.0, lo=0, lo_open=True)
     keypoint_context: bool = False  # each point scored with the cloud's pooled features too (PointKeypoint)
     keypoint_fourier: int = ranged(0, lo=0)  # sin/cos position features at this many periods (PointKeypoint)
+    # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
+    # and steps it learns pick's cube far slower than the policy its actions (keypoint_probe.py).
+    keypoint_lr_scale: float = ranged(1.0, lo=0, lo_open=True)
 
     def __post_init__(self):
         super().__post_init__()
@@ -296,6 +299,15 @@ class InComPolicy(Policy):
             mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
         rgb = batch["point_rgb"].float() if self.keypoint.use_rgb else None
         return self.keypoint(batch["point_cloud"].float(), rgb, mask)
+
+    def optimizer_groups(self, lr: float) -> list[dict]:
+        """The keypoint's parameters at ``keypoint_lr_scale`` x ``lr``, the rest at ``lr``."""
+        if self.keypoint is None or self.config.keypoint_lr_scale == 1:
+            return super().optimizer_groups(lr)
+        own = {id(p) for p in self.keypoint.parameters()}
+        rest = [p for p in self.parameters() if p.requires_grad and id(p) not in own]
+        return [{"params": rest, "lr": lr},
+                {"params": list(self.keypoint.parameters()), "lr": lr * self.config.keypoint_lr_scale}]
 
     def _with_keypoint(self, batch: Batch, enc: dict) -> dict:
         """``enc`` with the keypoint and its token appended to c (and added to the global vector); the head's
