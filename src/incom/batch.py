@@ -248,7 +248,7 @@ def _check_plan_points(batch: Batch, B: int) -> None:
         _fail(PLAN_POINTS, "does not plan this batch's valid points (a plan made for other points?)")
 
 
-def _check_targets(batch: Batch, spec: BatchSpec) -> None:
+def _check_targets(batch: Batch, spec: BatchSpec, B: int) -> None:
     """A training batch carries each of ``spec.targets`` as a finite (B, K) float ``target/<key>``."""
     for name in spec.targets:
         key = TARGET_PREFIX + name
@@ -258,29 +258,30 @@ def _check_targets(batch: Batch, spec: BatchSpec) -> None:
         t = batch[key]
         if not isinstance(t, torch.Tensor) or not t.is_floating_point() or t.dim() != 2:
             _fail(key, "must be a (B, K) floating-point tensor")
+        _check_shape(key, t, (B, None))
         _check_magnitude(key, t)
 
 
 def validate_batch(batch: Batch, spec: BatchSpec, *, train: bool = False) -> int:
     """Raise ``ValueError`` naming the first bad field; return the batch size.
 
-    Checks, in order: required fields (``spec.required``, + ``actions`` and ``spec.targets`` when ``train``),
-    tensor types, a
-    non-empty batch, then per field dtype, shape and values (finite, ``|x| <= MAX_ABS``, the range rules in
-    the module table). An empty point cloud is an error only where the spec needs points. A point plan's keys
-    must be integer tensors whose points are exactly the batch's valid ones, sample by sample.
+    Checks, in order: required fields (``spec.required``, + ``actions`` when ``train``), tensor types, a
+    non-empty batch, ``spec.targets`` when ``train``, then per field dtype, shape and values (finite,
+    ``|x| <= MAX_ABS``, the range rules in the module table). An empty point cloud is an error only where the
+    spec needs points. A point plan's keys must be integer tensors whose points are exactly the batch's valid
+    ones, sample by sample.
     """
     if not isinstance(batch, dict):
         raise ValueError(f"batch must be a dict of tensors, got {type(batch).__name__}")  # noqa: TRY004  (contract)
     for key in spec.required + (("actions",) if train else ()):
         if key not in batch:
             raise ValueError(f"batch is missing required field {key!r}")
-    if train:
-        _check_targets(batch, spec)
     for key, t in batch.items():
         if key in OBS_KEYS + TARGET_KEYS and not isinstance(t, torch.Tensor):
             _fail(key, f"must be a torch.Tensor, got {type(t).__name__}")
     B = _batch_size(batch)
+    if train:
+        _check_targets(batch, spec, B)
     for key, expect in _expected_shapes(batch, spec, B).items():
         if key in batch:
             _check_dtype(key, batch[key])

@@ -134,6 +134,7 @@ def test_training_needs_the_target_and_inference_does_not():
 
 @pytest.mark.parametrize("corrupt, match", [(lambda t: t[:, :2], "has 2 entries"),
                                             (lambda t: t[:, 0], r"\(B, K\) floating-point"),
+                                            (lambda t: t[:1], r"has shape \(1, 3\), expected \(4, \*\)"),
                                             (lambda t: t.fill_(float("nan")), "NaN")])
 def test_a_bad_target_names_itself(corrupt, match):
     b = batch()
