@@ -9,6 +9,7 @@ import incom.envs as E
 from incom.data.obs import PRIVILEGED_EXTRA_KEYS, convert_obs
 from incom.envs.collect import PROGRESS, collect_demos
 from incom.envs.experts import rollout
+from incom.envs.perturb import StopSpread
 from incom.envs.wrapper import IncomEnv
 
 TASKS = ["pick", "place", "open", "close"]
@@ -199,6 +200,22 @@ def test_perturbed_collection_labels_with_the_expert_and_keeps_what_ran(lite_env
     assert np.any(diff[:, 11:] != 0) and np.all(np.abs(ran) <= 1)
     with pytest.raises(ValueError, match="perturbation"):  # no mix of clean and perturbed demos in one folder
         collect_demos("place", 2, tmp_path, seed=0, env=env.env)
+
+
+@pytest.mark.sim
+def test_stop_spread_moves_where_the_expert_stops_and_is_part_of_the_folder(lite_env, tmp_path):
+    env = lite_env("place")
+    collect_demos("place", 1, tmp_path, seed=2, env=env.env, stop_spread=0.12, keep_all=True)
+    with h5py.File(tmp_path / "HabLitePlace-v0_seed000002.h5") as f:
+        g = f["traj_0"]
+        meta, goal = json.loads(g.attrs["incom_stop_offset"]), g["obs/extra/goal_pos_wrt_base"][-1, :2]
+    along, lateral = StopSpread(0.12, 0.06).offset(2)
+    assert meta["offset_along_lateral"] == pytest.approx([along, lateral], abs=1e-4)
+    assert np.hypot(along, lateral) > 0.08  # seed 2's offset is large enough to tell from the nominal stop
+    # the base faces +x: the goal sits `along` nearer and `lateral` to the other side, to arrival tolerance
+    np.testing.assert_allclose(goal, [0.62 - along, -lateral], atol=0.05)
+    with pytest.raises(ValueError, match="stop spread"):  # no mix of spreads in one folder
+        collect_demos("place", 2, tmp_path, seed=2, env=env.env)
 
 
 @pytest.mark.sim

@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from incom.envs.perturb import BaseBursts
+from incom.envs.perturb import BaseBursts, StopSpread
 from incom.layout import FETCH
 
 
@@ -35,3 +35,17 @@ def test_zero_scale_is_the_expert_and_bad_settings_are_named():
         BaseBursts(-1.0)
     with pytest.raises(ValueError, match="length >= 1"):
         BaseBursts(0.3, length=0)
+
+
+def test_stop_spread_offsets_stay_in_their_box_repeat_per_seed_and_bad_settings_are_named():
+    spread = StopSpread(0.12, 0.06)
+    offsets = np.stack([spread.offset(s) for s in range(200)])
+    assert np.all(np.abs(offsets[:, 0]) <= 0.06) and np.all(np.abs(offsets[:, 1]) <= 0.12)
+    assert np.abs(offsets[:, 1]).max() > 0.1 and np.abs(offsets[:, 0]).max() > 0.05  # the box is used
+    np.testing.assert_array_equal(spread.offset(7), offsets[7])
+    assert not np.array_equal(offsets[7], offsets[8])
+    np.testing.assert_array_equal(StopSpread(0.0, 0.0).offset(3), [0.0, 0.0])
+    with pytest.raises(ValueError, match="stop spread"):
+        StopSpread(-0.1, 0.0)
+    with pytest.raises(ValueError, match="stop spread"):
+        StopSpread(0.1, float("nan"))

@@ -9,7 +9,9 @@ Seeds are tried in order from ``--seed``; the kept demos are the first N success
 base-velocity bursts, the recorded ``actions`` are the expert's, ``executed_actions`` what ran; the
 perturbation is stored in the h5 attrs and the progress file. ``--hold N`` records N more expert steps past
 the first success (the expert holds still at rest), so the demos show what to do once the task is done:
-MS-HAB's episodes run to their length and its success wants the robot static at the end.
+MS-HAB's episodes run to their length and its success wants the robot static at the end. ``--stop-spread M``
+has the expert stop its base up to M m sideways and M/2 along off its mark (``incom.envs.perturb.StopSpread``,
+one offset per episode seed, kept in the h5 attrs) and reach from there.
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from incom.envs import TASKS
-from incom.envs.perturb import BaseBursts
+from incom.envs.perturb import BaseBursts, StopSpread
 
 PROGRESS = ".collect_progress.json"
 
@@ -33,7 +35,7 @@ def episode_name(gym_id: str, seed: int) -> str:
 
 
 def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
-                perturb: BaseBursts | None = None, hold: int = 0) -> bool:
+                perturb: BaseBursts | None = None, hold: int = 0, spread: StopSpread | None = None) -> bool:
     """Roll the expert out once on the raw ManiSkill env; write the episode if kept; return success.
 
     With ``hold`` > 0 the episode goes on for up to ``hold`` steps after the first success (fewer if the env
@@ -52,7 +54,8 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
                                     "(privileged state + pinocchio IK)")
     try:
         rec.reset(seed=seed)
-        expert = Expert(rec.unwrapped)
+        offset = spread.offset(seed) if spread is not None else np.zeros(2)
+        expert = Expert(rec.unwrapped, stop_offset=offset)
         if perturb is not None:
             perturb.reset(seed)
         success, clean, executed, after = False, [], [], 0
@@ -74,6 +77,10 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
             f["traj_0/actions"][...] = np.asarray(clean, dtype=np.float32)
             f["traj_0/executed_actions"] = np.asarray(executed, dtype=np.float32)
             f["traj_0"].attrs["incom_perturbation"] = json.dumps(perturb.describe())
+    if keep and spread is not None:
+        with h5py.File(out / f"{tmp}.h5", "r+") as f:
+            f["traj_0"].attrs["incom_stop_offset"] = json.dumps(
+                {**spread.describe(), "offset_along_lateral": np.round(offset, 5).tolist()})
     for ext in (".h5", ".json"):
         src = out / f"{tmp}{ext}"
         if keep:
@@ -83,7 +90,8 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
     return success
 
 
-def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int) -> dict[int, bool]:
+def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int,
+                   spread: dict | None = None) -> dict[int, bool]:
     from incom.envs import EXPERT_VERSION
     path = out / PROGRESS
     if not path.exists():
@@ -105,14 +113,17 @@ def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int) -> d
     if data.get("hold", 0) != hold:
         raise ValueError(f"{path}: folder was collected with --hold {data.get('hold', 0)}, now {hold}; "
                          "use another --out")
+    if data.get("stop_spread") != spread:
+        raise ValueError(f"{path}: folder was collected with stop spread {data.get('stop_spread')}, now "
+                         f"{spread}; use another --out")
     return {int(k): bool(v) for k, v in data.get("attempted", {}).items()}
 
 
 def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: dict | None,
-                   hold: int) -> None:
+                   hold: int, spread: dict | None = None) -> None:
     from incom.envs import EXPERT_VERSION
     tmp = out / f"{PROGRESS}.tmp"
-    tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb, "hold": hold,
+    tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb, "hold": hold, "stop_spread": spread,
                                "expert": EXPERT_VERSION,
                                "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
     os.replace(tmp, out / PROGRESS)
@@ -121,16 +132,18 @@ def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: 
 _WORKER = {}
 
 
-def _worker_init(task: str, out: str, keep_all: bool, perturb: BaseBursts | None, hold: int):
+def _worker_init(task: str, out: str, keep_all: bool, perturb: BaseBursts | None, hold: int,
+                 spread: StopSpread | None):
     from incom.envs import GYM_IDS, make_raw
 
     _WORKER.update(env=make_raw(task), out=Path(out), gym_id=GYM_IDS[task], keep_all=keep_all,
-                   perturb=perturb, hold=hold)
+                   perturb=perturb, hold=hold, spread=spread)
 
 
 def _worker_run(seed: int) -> tuple[int, bool]:
     w = _WORKER
-    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"], w["perturb"], w["hold"])
+    return seed, run_episode(w["env"], w["out"], w["gym_id"], seed, w["keep_all"], w["perturb"], w["hold"],
+                             w["spread"])
 
 
 def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> bool:
@@ -147,10 +160,11 @@ def _needed(attempted: dict[int, bool], start: int, n: int, keep_all: bool) -> b
 
 def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, workers: int = 1,
                   keep_all: bool = False, env=None, max_attempts: int | None = None,
-                  perturb: float = 0.0, hold: int = 0) -> dict:
+                  perturb: float = 0.0, hold: int = 0, stop_spread: float = 0.0) -> dict:
     """Collect ``episodes`` kept demos into ``out``; returns counts. ``env`` reuses an open raw env
     (1 worker). ``perturb`` > 0: DART-style base bursts of that std (``incom.envs.perturb.BaseBursts``);
-    ``hold``: steps recorded past the first success (``run_episode``)."""
+    ``hold``: steps recorded past the first success (``run_episode``); ``stop_spread`` > 0: the expert's base
+    goal moves up to that many metres sideways and half as many along, per episode (``StopSpread``)."""
     from incom.envs import GYM_IDS, make_raw, resolve_task
 
     task = resolve_task(task)
@@ -164,7 +178,9 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
         stale.unlink()
     bursts = BaseBursts(perturb) if perturb else None
     described = bursts.describe() if bursts else None
-    attempted = _load_progress(out, gym_id, described, hold)
+    spread = StopSpread(stop_spread, stop_spread / 2) if stop_spread else None
+    spread_d = spread.describe() if spread else None
+    attempted = _load_progress(out, gym_id, described, hold, spread_d)
     max_attempts = max_attempts or 5 * episodes + 10
     kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)
     bar = tqdm(total=episodes, initial=min(kept(), episodes), desc=f"collect {task}", unit="demo")
@@ -172,7 +188,7 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
 
     def record(s: int, ok: bool):
         attempted[s] = ok
-        _save_progress(out, gym_id, attempted, described, hold)
+        _save_progress(out, gym_id, attempted, described, hold, spread_d)
         bar.n = min(kept(), episodes)
         bar.set_postfix(tried=len(attempted), ok=sum(attempted.values()))
 
@@ -181,10 +197,10 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
         for s in todo:
             if not _needed(attempted, seed, episodes, keep_all):
                 break
-            record(s, run_episode(env, out, gym_id, s, keep_all, bursts, hold))
+            record(s, run_episode(env, out, gym_id, s, keep_all, bursts, hold, spread))
     else:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_worker_init,
-                                 initargs=(task, str(out), keep_all, bursts, hold)) as pool:
+                                 initargs=(task, str(out), keep_all, bursts, hold, spread)) as pool:
             running = set()
             while True:
                 while len(running) < workers and _needed(attempted, seed, episodes, keep_all):
@@ -198,13 +214,13 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
                 for f in done:
                     record(*f.result())
     bar.close()
-    _trim(out, gym_id, attempted, seed, episodes, keep_all, described, hold)
+    _trim(out, gym_id, attempted, seed, episodes, keep_all, described, hold, spread_d)
     return {"kept": min(kept(), episodes), "attempted": len(attempted),
             "successes": sum(attempted.values()), "out": str(out)}
 
 
 def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int, keep_all: bool,
-          perturb: dict | None, hold: int) -> None:
+          perturb: dict | None, hold: int, spread: dict | None = None) -> None:
     """Parallel workers may finish a few episodes past the N-th kept seed; drop those so the result is the
     same as a single-worker run."""
     kept = sorted(s for s in attempted if s >= start and (attempted[s] or keep_all))
@@ -212,7 +228,7 @@ def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int
         for ext in (".h5", ".json"):
             (out / f"{episode_name(gym_id, s)}{ext}").unlink(missing_ok=True)
         del attempted[s]
-    _save_progress(out, gym_id, attempted, perturb, hold)
+    _save_progress(out, gym_id, attempted, perturb, hold, spread)
 
 
 def add_arguments(parser) -> None:
@@ -229,11 +245,16 @@ def add_arguments(parser) -> None:
     parser.add_argument("--hold", type=int, default=0, metavar="STEPS",
                         help="record this many expert steps past the first success (the robot holding still "
                              "at rest), so policies learn to stop; 0 = end at the first success")
+    parser.add_argument("--stop-spread", type=float, default=0.0, metavar="M",
+                        help="the expert stops its base up to M metres sideways (M/2 along) off its mark, "
+                             "one random offset per episode, and reaches from there (incom.envs.perturb); "
+                             "0 = off")
 
 
 def main(args) -> int:
     stats = collect_demos(args.task, args.episodes, args.out, seed=args.seed, workers=args.workers,
-                          keep_all=args.keep_all, perturb=args.perturb, hold=args.hold)
+                          keep_all=args.keep_all, perturb=args.perturb, hold=args.hold,
+                          stop_spread=args.stop_spread)
     print(f"kept {stats['kept']} demos ({stats['successes']} successes in {stats['attempted']} attempts) "
           f"in {stats['out']}")
     return 0 if stats["kept"] >= args.episodes else 1

@@ -39,8 +39,11 @@ def grasp_pose(p, approach, closing) -> sapien.Pose:
 class Expert:
     """A staged controller; call :meth:`act` once per control step after ``env.reset``."""
 
-    def __init__(self, env: HabLiteEnv):
+    def __init__(self, env: HabLiteEnv, stop_offset=(0.0, 0.0)):
+        """``stop_offset``: (along, lateral) metres added to every base goal the expert sets
+        (``incom.envs.perturb.StopSpread``); the reach is planned from where the base then stops."""
         self.env = env
+        self.stop_offset = np.asarray(stop_offset, dtype=np.float64)
         robot = env.agent.robot._objs[0]
         self.pin = robot.create_pinocchio_model()
         self.tcp_index = env.agent.tcp._objs[0].index
@@ -157,8 +160,10 @@ class Expert:
         return self.action()
 
     def base_pose_for(self, target_xy, standoff: float) -> np.ndarray:
-        """Face +x (towards the table/counter), ``standoff`` metres behind ``target_xy``."""
-        return np.array([target_xy[0] - standoff, target_xy[1], 0.0])
+        """Face +x (towards the table/counter), ``standoff`` metres behind ``target_xy``, moved by
+        ``stop_offset`` (along +x, lateral +y: the goal's own frame, as it faces +x)."""
+        along, lateral = self.stop_offset
+        return np.array([target_xy[0] - standoff + along, target_xy[1] + lateral, 0.0])
 
     def _drive(self, target_xy, standoff, wait: bool = True):
         """Set the base goal once; the stage ends when the base is near it, or at once without ``wait`` (the

@@ -8,6 +8,11 @@ from ever passing; and only while the expert can still correct in time (``Expert
 200-step limit and ~150-step demos, bursts during the drawer push or the last centimetres of an arrival turned
 half the demos into time-outs (3 of 6 kept in a first try). A constant offset over a burst is used because
 white noise averages out.
+
+:class:`StopSpread` is the other kind: the expert stops its base off its nominal pre-manipulation pose by a
+random offset per episode and plans its reach from there, so the demos show the arm reaching the object from
+the range of base poses a learned base ends in (the expert alone always stops within ~2 cm of its mark, so its
+arm never learns to compensate a base that does not).
 """
 
 from __future__ import annotations
@@ -48,3 +53,21 @@ class BaseBursts:
 
     def describe(self) -> dict:
         return {"kind": "base_bursts", **asdict(self)}
+
+
+@dataclass
+class StopSpread:
+    lateral: float  # m: the base goal moves uniformly within +-lateral sideways (the base frame's y)
+    along: float  # m: and within +-along towards/away from the target (x)
+
+    def __post_init__(self):
+        if not (0 <= self.lateral < 1 and 0 <= self.along < 1):
+            raise ValueError(f"stop spread needs 0 <= lateral, along < 1 m; got {asdict(self)}")
+
+    def offset(self, seed: int) -> np.ndarray:
+        """The episode's (along, lateral) offset in metres, the same for the same seed."""
+        u = np.random.default_rng([seed, 1]).uniform(-1.0, 1.0, 2)  # its own stream: not the bursts'
+        return u * [self.along, self.lateral]
+
+    def describe(self) -> dict:
+        return {"kind": "stop_spread", **asdict(self)}
