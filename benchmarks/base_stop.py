@@ -1,0 +1,106 @@
+"""Where did the base stop? Replays an ``incom eval`` JSON's executed actions on the state-only env (the CPU
+physics is deterministic for the same env seed and actions) and reads, at the step the gripper came closest to
+the object, the object's position in the base frame (privileged, read only here). Beside it, the same for
+demos (``--demos``, at their first grasp): the scripted expert plans its reach from where its base stopped,
+so the demos show the range of base-frame object positions the policy's arm was taught to reach. The closest
+step counts only until the first grasp (carried, the object stays at the gripper wherever the arm goes).
+
+A failure whose object sits far from the demos' range is a base that stopped off its mark; one inside it is
+the arm's (or the grasp's) fault.
+
+  python benchmarks/base_stop.py --eval RUN/eval/pick_seed1.json --demos DEMOS
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import h5py
+import numpy as np
+from tqdm import tqdm
+
+KEY = "obj_pose_wrt_base"
+
+
+def grasp_place(path: Path) -> np.ndarray:
+    """The object's base-frame xyz at the demo's first grasped frame."""
+    with h5py.File(path, "r") as f:
+        extra = f["traj_0/obs/extra"]
+        obj, grasped = extra[KEY][:, :3], extra["is_grasped"][:].reshape(-1).astype(bool)
+    if not grasped.any():
+        raise ValueError(f"{path}: the demo never grasps")
+    return obj[int(np.argmax(grasped))]
+
+
+def replay(env, record: dict) -> tuple[float, np.ndarray]:
+    """(closest gripper-object distance before the first grasp, the object's base-frame xyz there) of one
+    evaluated episode, replayed on a state-only raw env (``incom.envs.make_raw(task, render=False)``)."""
+    env.reset(seed=record["env_seed"])
+    best, where = float("inf"), None
+    for action in record["actions"]:
+        obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float32))
+        dist = float(np.asarray(info["tcp_obj_dist"]).reshape(-1)[0])
+        if dist < best:
+            best, where = dist, np.asarray(obs["extra"][KEY]).reshape(-1)[:3].copy()
+        if bool(np.asarray(info["is_grasped"]).reshape(-1)[0]):
+            break
+    if where is None:
+        raise ValueError(f"env seed {record['env_seed']}: the episode recorded no actions")
+    return best, where
+
+
+def episodes(eval_json: Path) -> tuple[str, list[dict]]:
+    result = json.loads(eval_json.read_text())
+    eps = [e for e in result.get("episodes", []) if e.get("actions")]
+    if not eps:
+        raise ValueError(f"{eval_json}: no episode with recorded actions")
+    return result["task"], eps
+
+
+def print_table(rows: list[tuple], demo: np.ndarray | None) -> None:
+    print("| env seed | failure | closest cm before a grasp (replayed) / in the episode (recorded) "
+          "| object in the base frame there: x, y cm |")
+    print("|---|---|---|---|")
+    for seed, failure, rec, best, xyz in rows:
+        print(f"| {seed} | {failure or 'success'} | {100 * best:.1f} / {100 * rec:.1f} | "
+              f"{100 * xyz[0]:.1f}, {100 * xyz[1]:.1f} |")
+    if demo is None:
+        return
+    centre, spread = 100 * demo.mean(0), 100 * demo.std(0)
+    print(f"\ndemos ({len(demo)}): object at the first grasp x {centre[0]:.1f} ± {spread[0]:.1f}, "
+          f"y {centre[1]:.1f} ± {spread[1]:.1f} cm (mean ± std)")
+    for ok, name in ((True, "successes"), (False, "failures")):
+        off = [np.linalg.norm(100 * xyz[:2] - centre[:2]) for _, f, _, _, xyz in rows if (f is None) == ok]
+        if off:
+            print(f"{name} ({len(off)}): the object {np.median(off):.1f} cm (median; max {max(off):.1f}) "
+                  "from the demos' mean place in the base frame")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--eval", required=True, type=Path, help="an incom eval JSON (its episodes' actions)")
+    p.add_argument("--demos", type=Path, help="a demo folder: the expert's base-frame object places beside")
+    args = p.parse_args(argv)
+    from incom.envs import make_raw
+
+    task, eps = episodes(args.eval)
+    demo = None
+    if args.demos is not None:
+        files = sorted(args.demos.glob("*.h5"))
+        if not files:
+            raise SystemExit(f"{args.demos}: no .h5 demos")
+        demo = np.stack([grasp_place(f) for f in files])
+    env = make_raw(task, render=False)
+    rows = []
+    for e in tqdm(eps, desc="replay", unit="episode"):
+        best, xyz = replay(env, e)
+        rows.append((e["env_seed"], e.get("failure"), e["outcome"]["closest_tcp_obj_dist"], best, xyz))
+    env.close()
+    print_table(rows, demo)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
