@@ -11,7 +11,8 @@ takes seconds. Arguments after the subcommand go to `incom train` / `incom eval`
   python benchmarks/oracle.py eval --run runs/pick/oracle --task pick --episodes 20 --seeds 1 --execute 4
 
 ``--key goal_pos_wrt_base`` (before the subcommand) appends place's goal position instead of the object's
-pose.
+pose. ``--zero-history`` (first) hands the `mlp` an all-zero action history in training and evaluation: does
+the oracle copy its own past actions (BC's copycat failure)?
 
 ``--aux W`` (before the subcommand) asks instead whether InCoM's perception path *can* carry that position: it
 is not an input but a training-only target of ``incom_aux`` (InCoM + one learnt query attending to its voxel
@@ -68,6 +69,7 @@ AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units 
 AUX_FEED = False  # --aux-feed: the head also reads the readout
 AUX_TF = False  # --aux-tf: fed like --aux-feed, the true value in training (teacher forcing)
 AUX_POINTS = False  # --aux-points: the readout is a soft keypoint over the cloud's points instead
+ZERO_HISTORY = False  # --zero-history: the mlp's action history input is all zeros
 RELAY: str | None = None  # --relay READER: evaluation hands the oracle READER's estimate, not the true value
 DISC_RGB = (0.8627, 0.2314, 0.2314)  # the red disc's colour as the minimal shader renders it (point_rgb)
 DISC_RGB_TOL = 0.03  # per channel; nothing else in the scenes comes this close
@@ -366,9 +368,19 @@ def _reader(kind: str, policy, data: str):
     return read, KEY, make_dataset([data], policy.config)
 
 
+def zero_history() -> None:
+    """The `mlp`'s history features, zeroed (same shape: the network is unchanged)."""
+    from incom.policies import mlp
+    features = mlp.history_features
+    mlp.history_features = lambda policy, batch: torch.zeros_like(features(policy, batch))
+
+
 def main() -> int:
-    global KEY, AUX_WEIGHT, AUX_FEED, AUX_TF, AUX_POINTS, RELAY
+    global KEY, AUX_WEIGHT, AUX_FEED, AUX_TF, AUX_POINTS, RELAY, ZERO_HISTORY
     argv = sys.argv[1:]
+    if argv[:1] == ["--zero-history"]:
+        ZERO_HISTORY, argv = True, argv[1:]
+        zero_history()
     if argv[:1] == ["--key"]:
         if len(argv) < 2:
             raise SystemExit(f"--key needs a value, one of {sorted(KEYS)}")

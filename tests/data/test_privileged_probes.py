@@ -319,3 +319,17 @@ def test_keypoint_probe_learns_a_point_of_its_own_colour():
     with torch.no_grad():
         err = (kp(xyz, rgb, frames["point_mask"]) - frames["target/x"]).norm(dim=-1)
     assert err.median() < 0.05  # the clouds spread over 2 m
+
+
+def test_zero_history_makes_the_oracle_mlp_blind_to_its_own_past_actions(monkeypatch):
+    from incom.policies import mlp
+    from incom.testing import small_policy, spec_batch
+    oracle = load("oracle")
+    monkeypatch.setattr(mlp, "history_features", mlp.history_features)  # restored after the test
+    policy = small_policy("mlp")
+    batch = spec_batch(policy.config.batch_spec())
+    other = {**batch, "action_history": batch["action_history"] + 1.0}
+    with torch.no_grad():
+        assert not torch.allclose(policy._chunk(batch), policy._chunk(other))
+        oracle.zero_history()
+        torch.testing.assert_close(policy._chunk(batch), policy._chunk(other))
