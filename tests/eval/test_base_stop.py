@@ -5,22 +5,11 @@ import json
 import h5py
 import numpy as np
 import pytest
-from benchmark_script import load
+from benchmark_script import expert_actions, load
 
 base_stop = load("base_stop")
 
 TASK = "pick"  # the conftest's env
-
-
-def expert_actions(env, seed: int) -> list[np.ndarray]:
-    from incom.envs.experts import Expert
-    env.reset(seed=seed)
-    expert, actions = Expert(env.unwrapped), []
-    while len(actions) < 200:
-        actions.append(expert.act())
-        if bool(env.step(actions[-1])[-1]["success"]):
-            return actions
-    raise AssertionError("the scripted expert did not pick")
 
 
 @pytest.mark.sim

@@ -4,23 +4,12 @@ import json
 
 import numpy as np
 import pytest
-from benchmark_script import load
+from benchmark_script import expert_actions, load
 
 diagnose = load("diagnose")
 
 
 TASK = "place"  # the conftest's env
-
-
-def expert_actions(env, seed: int) -> list[np.ndarray]:
-    from incom.envs.experts import Expert
-    env.reset(seed=seed)
-    expert, actions = Expert(env.unwrapped), []
-    while len(actions) < 200:
-        actions.append(expert.act())
-        if bool(env.step(actions[-1])[-1]["success"]):
-            return actions
-    raise AssertionError("the scripted expert did not place")
 
 
 def test_expert_release_is_at_the_goal_on_the_table_and_the_replay_reproduces_its_end(env):
