@@ -147,12 +147,13 @@ def test_drawer_expert_reaches_while_the_base_drives(lite_env, task):
 
 def test_a_folder_of_another_expert_version_is_not_resumed(tmp_path):
     from incom.envs.collect import _load_progress
+    clean = {"perturbation": None, "hold": 0, "stop_spread": None}
     progress = {"env_id": "HabLiteClose-v0", "perturbation": None, "hold": 0, "attempted": {"0": True}}
     (tmp_path / PROGRESS).write_text(json.dumps(progress))  # written before the version was: version 1
     with pytest.raises(ValueError, match=f"expert version 1, this incom's is {E.EXPERT_VERSION}"):
-        _load_progress(tmp_path, "HabLiteClose-v0", None, 0)
+        _load_progress(tmp_path, "HabLiteClose-v0", clean)
     (tmp_path / PROGRESS).write_text(json.dumps(progress | {"expert": E.EXPERT_VERSION}))
-    assert _load_progress(tmp_path, "HabLiteClose-v0", None, 0) == {0: True}
+    assert _load_progress(tmp_path, "HabLiteClose-v0", clean) == {0: True}
 
 
 @pytest.mark.sim

@@ -90,8 +90,13 @@ def run_episode(env, out: Path, gym_id: str, seed: int, keep_all: bool,
     return success
 
 
-def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int,
-                   spread: dict | None = None) -> dict[int, bool]:
+# What a folder's demos were collected with (progress file keys), each one's value before it was written,
+# and its name in the error that refuses a resume with another value.
+RECIPE = {"perturbation": (None, "perturbation"), "hold": (0, "--hold"), "stop_spread": (None, "stop spread")}
+
+
+def _load_progress(out: Path, gym_id: str, recipe: dict) -> dict[int, bool]:
+    """The folder's attempted seeds; an error when it holds another task, expert version or ``recipe``."""
     from incom.envs import EXPERT_VERSION
     path = out / PROGRESS
     if not path.exists():
@@ -104,27 +109,20 @@ def _load_progress(out: Path, gym_id: str, perturb: dict | None, hold: int,
     if data.get("env_id") not in (None, gym_id):
         raise ValueError(f"{path}: folder holds a {data['env_id']} collection, not {gym_id}; "
                          "use another --out")
-    if data.get("perturbation") != perturb:
-        raise ValueError(f"{path}: folder was collected with perturbation {data.get('perturbation')}, "
-                         f"now {perturb}; use another --out")
     if data.get("expert", 1) != EXPERT_VERSION:  # progress files before the version was written: 1
         raise ValueError(f"{path}: folder holds demos of expert version {data.get('expert', 1)}, this "
                          f"incom's is {EXPERT_VERSION} (another behaviour); use another --out")
-    if data.get("hold", 0) != hold:
-        raise ValueError(f"{path}: folder was collected with --hold {data.get('hold', 0)}, now {hold}; "
-                         "use another --out")
-    if data.get("stop_spread") != spread:
-        raise ValueError(f"{path}: folder was collected with stop spread {data.get('stop_spread')}, now "
-                         f"{spread}; use another --out")
+    for key, (default, name) in RECIPE.items():
+        if data.get(key, default) != recipe[key]:
+            raise ValueError(f"{path}: folder was collected with {name} {data.get(key, default)}, now "
+                             f"{recipe[key]}; use another --out")
     return {int(k): bool(v) for k, v in data.get("attempted", {}).items()}
 
 
-def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], perturb: dict | None,
-                   hold: int, spread: dict | None = None) -> None:
+def _save_progress(out: Path, gym_id: str, attempted: dict[int, bool], recipe: dict) -> None:
     from incom.envs import EXPERT_VERSION
     tmp = out / f"{PROGRESS}.tmp"
-    tmp.write_text(json.dumps({"env_id": gym_id, "perturbation": perturb, "hold": hold, "stop_spread": spread,
-                               "expert": EXPERT_VERSION,
+    tmp.write_text(json.dumps({"env_id": gym_id, **recipe, "expert": EXPERT_VERSION,
                                "attempted": {str(k): v for k, v in sorted(attempted.items())}}))
     os.replace(tmp, out / PROGRESS)
 
@@ -177,10 +175,10 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
     for stale in out.glob(".tmp_*"):  # leftovers of an interrupted episode: that seed is simply redone
         stale.unlink()
     bursts = BaseBursts(perturb) if perturb else None
-    described = bursts.describe() if bursts else None
     spread = StopSpread(stop_spread, stop_spread / 2) if stop_spread else None
-    spread_d = spread.describe() if spread else None
-    attempted = _load_progress(out, gym_id, described, hold, spread_d)
+    recipe = {"perturbation": bursts.describe() if bursts else None, "hold": hold,
+              "stop_spread": spread.describe() if spread else None}
+    attempted = _load_progress(out, gym_id, recipe)
     max_attempts = max_attempts or 5 * episodes + 10
     kept = lambda: sum(attempted[s] or keep_all for s in attempted if s >= seed)
     bar = tqdm(total=episodes, initial=min(kept(), episodes), desc=f"collect {task}", unit="demo")
@@ -188,7 +186,7 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
 
     def record(s: int, ok: bool):
         attempted[s] = ok
-        _save_progress(out, gym_id, attempted, described, hold, spread_d)
+        _save_progress(out, gym_id, attempted, recipe)
         bar.n = min(kept(), episodes)
         bar.set_postfix(tried=len(attempted), ok=sum(attempted.values()))
 
@@ -214,13 +212,13 @@ def collect_demos(task: str, episodes: int, out: str | Path, *, seed: int = 0, w
                 for f in done:
                     record(*f.result())
     bar.close()
-    _trim(out, gym_id, attempted, seed, episodes, keep_all, described, hold, spread_d)
+    _trim(out, gym_id, attempted, seed, episodes, keep_all, recipe)
     return {"kept": min(kept(), episodes), "attempted": len(attempted),
             "successes": sum(attempted.values()), "out": str(out)}
 
 
 def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int, keep_all: bool,
-          perturb: dict | None, hold: int, spread: dict | None = None) -> None:
+          recipe: dict) -> None:
     """Parallel workers may finish a few episodes past the N-th kept seed; drop those so the result is the
     same as a single-worker run."""
     kept = sorted(s for s in attempted if s >= start and (attempted[s] or keep_all))
@@ -228,7 +226,7 @@ def _trim(out: Path, gym_id: str, attempted: dict[int, bool], start: int, n: int
         for ext in (".h5", ".json"):
             (out / f"{episode_name(gym_id, s)}{ext}").unlink(missing_ok=True)
         del attempted[s]
-    _save_progress(out, gym_id, attempted, perturb, hold, spread)
+    _save_progress(out, gym_id, attempted, recipe)
 
 
 def add_arguments(parser) -> None:
