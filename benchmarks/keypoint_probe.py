@@ -39,10 +39,10 @@ def load_frames(ds, index: list[int], key: str) -> dict[str, torch.Tensor]:
 
 
 def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int,
-          context: bool = False, fourier: int = 0) -> PointKeypoint:
+          context: bool = False, fourier: int = 0, stages: int = 1) -> PointKeypoint:
     """The keypoint's loss as InCoM computes it (squared error in 10 cm units) on random batches."""
     torch.manual_seed(seed)
-    kp = PointKeypoint(context=context, fourier=fourier)
+    kp = PointKeypoint(context=context, fourier=fourier, stages=stages)
     opt = torch.optim.Adam(kp.parameters(), lr=lr)
     n = len(frames[key])
     bar = tqdm(range(steps), desc="keypoint", unit="step")
@@ -70,9 +70,9 @@ def main() -> int:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--variants", nargs="+", default=["off:0"], metavar="CONTEXT:FOURIER",
+    p.add_argument("--variants", nargs="+", default=["off:0"], metavar="CONTEXT:FOURIER[:STAGES]",
                    help="keypoints to train on the same loaded frames: keypoint_context (on|off) : "
-                        "keypoint_fourier (an int), e.g. off:0 on:8")
+                        "keypoint_fourier (an int) [: keypoint_stages, default 1], e.g. off:0 on:8 on:8:2")
     a = p.parse_args()
     config = replace(policy_class("incom").preset_config("tiny"),
                      **{**parse_overrides(a.set), "keypoint_target": a.key})
@@ -84,18 +84,19 @@ def main() -> int:
     xyz, _, grasped = object_xy(held, a.key)
     scored = oracle.scored_frames(held, a.key, grasped, a.stride)
     for variant in a.variants:
-        context, fourier = variant.split(":")
-        kp = train(frames, key, a.steps, a.batch_size, a.lr, a.seed, context == "on", int(fourier))
+        context, fourier, stages = (variant.split(":") + ["1"])[:3]
+        kp = train(frames, key, a.steps, a.batch_size, a.lr, a.seed, context == "on", int(fourier),
+                   int(stages))
 
         def read(b, kp=kp):
             return kp(b["point_cloud"].float(), b["point_rgb"].float(), b["point_mask"])
 
         pred, rows, qpos = oracle.read_frames(read, held, scored)
-        print(f"\nkeypoint_context={context} keypoint_fourier={fourier}: trained on {len(index)} frames of "
-              f"{a.data} ({a.steps} x {a.batch_size}, lr {a.lr}, seed {a.seed}; "
+        print(f"\nkeypoint_context={context} keypoint_fourier={fourier} keypoint_stages={stages}: trained on "
+              f"{len(index)} frames of {a.data} ({a.steps} x {a.batch_size}, lr {a.lr}, seed {a.seed}; "
               f"--set {' '.join(a.set) or '(preset)'})")
         oracle.print_scores(f"PointKeypoint on {a.heldout}", a.key, xyz, pred, rows, qpos,
-                            f"keypoint ({a.key}, context {context}, fourier {fourier})")
+                            f"keypoint ({a.key}, context {context}, fourier {fourier}, stages {stages})")
     return 0
 
 

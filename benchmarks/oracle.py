@@ -59,10 +59,11 @@ from incom.cli import main as cli_main
 from incom.data.maniskill_h5 import ManiSkillH5Dataset
 from incom.envs.wrapper import IncomEnv
 from incom.model.keypoint import PointKeypoint
-from incom.policies.base import register_policy
+from incom.policies.base import read_policy_meta, register_policy
 from incom.policies.incom import InComPolicy
 
-KEYS = {"obj_pose_wrt_base": 7, "goal_pos_wrt_base": 3}  # privileged extra -> its width
+KEYS = {"obj_pose_wrt_base": 7, "obj_pos_wrt_base": 3, "goal_pos_wrt_base": 3}  # privileged value -> width
+SOURCES = {"obj_pos_wrt_base": "obj_pose_wrt_base"}  # a value that is the first entries of another extra
 KEY = "obj_pose_wrt_base"
 AUX_WEIGHT: float | None = None  # --aux: the value is a training target of incom_aux, not an input
 AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
@@ -75,6 +76,16 @@ DISC_RGB = (0.8627, 0.2314, 0.2314)  # the red disc's colour as the minimal shad
 DISC_RGB_TOL = 0.03  # per channel; nothing else in the scenes comes this close
 
 
+def source() -> str:
+    """The h5 / env extra that ``KEY`` is read from."""
+    return SOURCES.get(KEY, KEY)
+
+
+def privileged(value):
+    """``KEY``'s entries of its source's (last axis) ``value``."""
+    return value[..., :KEYS[KEY]]
+
+
 class OracleDataset(ManiSkillH5Dataset):
     """Demos whose proprio ends with the privileged ``KEY`` (the object's xyz + wxyz) from the same step."""
 
@@ -85,7 +96,7 @@ class OracleDataset(ManiSkillH5Dataset):
     def _stat_parts(self, ep):
         parts = super()._stat_parts(ep)
         if AUX_WEIGHT is None:
-            value = self._file(ep.file)[ep.key][f"obs/extra/{KEY}"]
+            value = privileged(self._file(ep.file)[ep.key][f"obs/extra/{source()}"])
             parts[f"obs/extra/{KEY}"] = value[:len(parts["actions"])]
         return parts
 
@@ -94,7 +105,8 @@ class OracleDataset(ManiSkillH5Dataset):
         out = super()._load(index)
         e, t = self.index.locate(index)
         ep = self.episodes[e]
-        pose = torch.as_tensor(self._file(ep.file)[ep.key][f"obs/extra/{KEY}"][t], dtype=torch.float32)
+        pose = torch.as_tensor(privileged(self._file(ep.file)[ep.key][f"obs/extra/{source()}"][t]),
+                               dtype=torch.float32)
         if AUX_WEIGHT is not None:
             return {**out, "aux_target": pose[:3]}
         out["proprio"] = torch.cat((out["proprio"], pose))
@@ -179,9 +191,10 @@ class OracleEnv(IncomEnv):
 
     def convert(self, raw: dict) -> dict:
         obs = super().convert(raw)
-        pose = raw["extra"][KEY]
+        pose = raw["extra"][source()]
         pose = pose.cpu().numpy() if isinstance(pose, torch.Tensor) else np.asarray(pose)
-        return {**obs, "proprio": np.concatenate((obs["proprio"], pose.reshape(-1).astype(np.float32)))}
+        pose = privileged(pose.reshape(-1)).astype(np.float32)
+        return {**obs, "proprio": np.concatenate((obs["proprio"], pose))}
 
 
 class ColourReader:
@@ -206,20 +219,50 @@ class ColourReader:
 
 
 def make_reader(spec: str, load, oracle):
-    """``colour`` or an ``incom_aux`` run (loaded with ``load``) -> a callable batch -> (B, 3) estimate, for
-    ``oracle``: the colour reader's prior is its training mean; a run must fuse its points as the oracle's."""
+    """``colour``, an ``incom_aux`` run or an InCoM keypoint run (``keypoint_target``), loaded with ``load``,
+    -> a callable batch -> (B, 3) estimate, for ``oracle``: the colour reader's prior is its training mean;
+    a run must fuse its points as an oracle that reads points does."""
     if spec == "colour":
         return ColourReader(oracle.normalizer.proprio_mean[-KEYS[KEY]:].detach().cpu())
     from incom.checkpoint import latest_policy_dir
-    if AUX_WEIGHT is None:
+    directory = latest_policy_dir(spec)
+    if read_policy_meta(directory)["policy"] == "incom_aux" and AUX_WEIGHT is None:
         raise SystemExit("--relay RUN reads an incom_aux run's readout: give --aux W [--aux-points] first")
-    reader = load(latest_policy_dir(spec)).eval()
-    if not isinstance(reader, AuxInComPolicy):
-        raise SystemExit(f"--relay {spec}: {reader.name!r} is not an incom_aux run")
-    if reader.config.points != oracle.config.points:
+    reader = load(directory).eval()
+    points = getattr(oracle.config, "points", None)
+    if points is not None and getattr(reader.config, "points", None) != points:
         raise SystemExit(f"--relay {spec}: its points config differs from the oracle's (the env fuses the "
-                         f"oracle's): {reader.config.points} vs {oracle.config.points}")
-    return lambda batch: reader.aux_prediction(batch).detach()
+                         f"oracle's): {reader.config.points} vs {points}")
+    if isinstance(reader, AuxInComPolicy):
+        return lambda batch: reader.aux_prediction(batch).detach()
+    if isinstance(reader, InComPolicy) and reader.config.keypoint_target:
+        return KeypointReader(reader)
+    raise SystemExit(f"--relay {spec}: {reader.name!r} is neither an incom_aux run nor an incom run with "
+                     "a keypoint_target")
+
+
+class KeypointReader:
+    """An InCoM run's soft keypoint of the batch's points; ``spec`` is the run's: the env renders what it
+    reads."""
+
+    def __init__(self, policy):
+        self.policy, self.spec = policy, policy.config.batch_spec()
+
+    def __call__(self, batch) -> torch.Tensor:
+        return self.policy.keypoint_position(self.policy.prepare_batch(batch)).detach()
+
+
+class RelayConfig:
+    """The oracle's config, whose batch spec is its reader's (the env renders the reader's inputs)."""
+
+    def __init__(self, config, spec):
+        self._config, self._spec = config, spec
+
+    def __getattr__(self, name):
+        return getattr(self._config, name)
+
+    def batch_spec(self):
+        return self._spec
 
 
 class Relay:
@@ -227,6 +270,8 @@ class Relay:
 
     def __init__(self, policy, read):
         self.policy, self.read = policy, read
+        spec = getattr(read, "spec", None)  # a reader with its own inputs: the env makes those
+        self.config = policy.config if spec is None else RelayConfig(policy.config, spec)
 
     def __getattr__(self, name):
         return getattr(self.policy, name)

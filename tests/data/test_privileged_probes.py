@@ -29,7 +29,7 @@ def load(name: str):
     return module
 
 
-@pytest.mark.parametrize("key", ["obj_pose_wrt_base", "goal_pos_wrt_base"])
+@pytest.mark.parametrize("key", ["obj_pose_wrt_base", "obj_pos_wrt_base", "goal_pos_wrt_base"])
 def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, monkeypatch, key):
     oracle = load("oracle")
     monkeypatch.setattr(oracle, "KEY", key)
@@ -39,7 +39,7 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
     i = len(ds) - 1
     e, t = ds.index.locate(i)
     with h5py.File(demo_h5) as f:
-        want = f[ds.episodes[e].key][f"obs/extra/{key}"][t]
+        want = f[ds.episodes[e].key][f"obs/extra/{oracle.source()}"][t][:oracle.KEYS[key]]
     out = ds[i]["proprio"]
     assert torch.equal(out[:plain.proprio_dim], plain[i]["proprio"])
     np.testing.assert_array_equal(out[plain.proprio_dim:].numpy(), want)
@@ -163,7 +163,7 @@ def test_aux_points_readout_is_a_place_among_the_valid_points(monkeypatch):
     policy = aux_policy()
     loss, _ = policy(b, torch.Generator().manual_seed(3))
     loss.backward()  # label-free (weight 0): the head's loss trains the keypoint
-    assert policy.aux_point.score[0].weight.grad.abs().sum() > 0
+    assert policy.aux_point.first.score[0].weight.grad.abs().sum() > 0
     obs = {k: v for k, v in b.items() if k not in ("actions", "aux_target")}
     obs["point_mask"] = torch.zeros_like(obs["point_mask"])
     obs["point_mask"][:, 7] = True  # one valid point: the keypoint is that point
@@ -259,17 +259,37 @@ def test_relay_from_a_run_needs_the_aux_flags_and_the_oracles_point_path(monkeyp
     from incom.policies import make_policy
     oracle = load("oracle")
     monkeypatch.setattr(oracle, "AUX_WEIGHT", None)
+    monkeypatch.setattr("incom.checkpoint.latest_policy_dir", lambda run: run)
+    monkeypatch.setattr(oracle, "read_policy_meta", lambda d: {"policy": "incom_aux"})
     with pytest.raises(SystemExit, match="give --aux W"):
         oracle.make_reader("runs/some_run", lambda d: None, FakeOracle())
     monkeypatch.setattr(oracle, "AUX_WEIGHT", 1.0)
-    monkeypatch.setattr("incom.checkpoint.latest_policy_dir", lambda run: run)
     reader = aux_policy()
     other = make_policy("incom", "tiny", decoder="dense", **{"points.min_z": 0.05})
     with pytest.raises(SystemExit, match="points config differs"):
         oracle.make_reader("runs/aux", lambda d: reader, other)
     plain = make_policy("mlp", "tiny")
-    with pytest.raises(SystemExit, match="not an incom_aux run"):
-        oracle.make_reader("runs/mlp", lambda d: plain, other)
+    with pytest.raises(SystemExit, match="neither an incom_aux run nor an incom run with a keypoint"):
+        oracle.make_reader("runs/mlp", lambda d: plain, FakeOracle())
+
+
+def test_relay_from_a_keypoint_run_renders_its_inputs_and_hands_the_oracle_its_keypoint(monkeypatch):
+    from incom.policies import make_policy
+    from incom.testing import random_batch
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "KEY", "obj_pos_wrt_base")
+    monkeypatch.setattr("incom.checkpoint.latest_policy_dir", lambda run: run)
+    monkeypatch.setattr(oracle, "read_policy_meta", lambda d: {"policy": "incom"})
+    runner = make_policy("incom", "tiny", keypoint_target="obj_pose_wrt_base", **{"points.n_points": 300})
+    relay = oracle.Relay(FakeOracle(), oracle.make_reader("runs/kt", lambda d: runner, FakeOracle()))
+    assert relay.config.batch_spec() == runner.config.batch_spec()  # the env renders the reader's points
+    assert relay.config.upper() == "ITS CONFIG"  # everything else is the oracle's
+    b = random_batch(2, S=37, N=300, img=84, seed=1)
+    obs = {k: v for k, v in b.items() if k != "actions"}
+    relay.predict_action_chunk(obs)
+    seen = relay.policy.seen["proprio"]
+    torch.testing.assert_close(seen[:, :37], obs["proprio"])
+    torch.testing.assert_close(seen[:, 37:], runner.keypoint_position(runner.prepare_batch(obs)))
 
 
 def test_aux_tf_feeds_the_head_the_true_position_in_training_and_the_readout_at_test(monkeypatch):

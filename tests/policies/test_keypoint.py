@@ -56,14 +56,14 @@ def test_with_context_a_points_weight_depends_on_the_rest_of_the_scene():
     other[0, 4] += 1.0  # one point moves: every point's score sees it through the pooled features
     feats = torch.cat(((rgb - 0.5) * 4, xyz / 2), -1)
     moved = torch.cat(((rgb - 0.5) * 4, other / 2), -1)
-    scores = [kp.score(torch.cat((loc, loc.amax(1, keepdim=True).expand_as(loc)), -1))[0, :4, 0]
-              for loc in (kp.local(feats), kp.local(moved))]
+    scores = [kp.first.score(torch.cat((loc, loc.amax(1, keepdim=True).expand_as(loc)), -1))[0, :4, 0]
+              for loc in (kp.first.local(feats), kp.first.local(moved))]
     assert not torch.allclose(*scores)
 
 
 def test_fourier_features_are_sin_and_cos_of_the_position_at_each_period():
     kp = PointKeypoint(use_rgb=False, fourier=3)
-    assert kp.score[0].in_features == 3 + 18
+    assert kp.first.score[0].in_features == 3 + 18
     periods = 2 * torch.pi / kp.freqs
     assert torch.allclose(periods, torch.tensor([0.05, 0.05 ** 0.5 * 8 ** 0.5, 8.0]), rtol=1e-5)
 
@@ -177,3 +177,29 @@ def test_the_keypoint_gets_its_own_learning_rate_through_the_schedule():
     low, high = (g["lr"] for g in opt.param_groups)
     assert 0 < low < 1e-3 and high == pytest.approx(10 * low)
     assert len(policy().optimizer_groups(1e-3)) == 1
+
+
+def test_a_later_stage_scores_the_points_from_the_first_stages_keypoint_too():
+    torch.manual_seed(0)
+    kp = PointKeypoint(context=True, fourier=2, stages=2)
+    xyz, rgb, mask = torch.rand(2, 50, 3), torch.rand(2, 50, 3), torch.ones(2, 50, dtype=torch.bool)
+    first = kp.first.local[0].in_features
+    assert kp.refine[0].local[0].in_features == first + 3 + 12  # + the position from the first keypoint
+    out = kp(xyz, rgb, mask)
+    with torch.no_grad():  # the first stage moved: the second reads the points from elsewhere
+        kp.first.score[-1].weight.mul_(20)
+    assert not torch.allclose(out, kp(xyz, rgb, mask))
+    loss = kp(xyz, rgb, mask).sum()
+    loss.backward()
+    assert kp.first.score[0].weight.grad.abs().sum() > 0  # trained through the second stage
+
+
+def test_a_one_stage_keypoints_weights_load_from_before_stages_and_stages_are_checked():
+    old = PointKeypoint(context=True, fourier=2)
+    legacy = {k.replace("first.", "", 1): v for k, v in old.state_dict().items()}  # local.*, score.*
+    new = PointKeypoint(context=True, fourier=2)
+    new.load_state_dict(legacy)
+    xyz, rgb, mask = torch.rand(1, 9, 3), torch.rand(1, 9, 3), torch.ones(1, 9, dtype=torch.bool)
+    torch.testing.assert_close(new(xyz, rgb, mask), old(xyz, rgb, mask))
+    with pytest.raises(ValueError, match="stages must be >= 1"):
+        PointKeypoint(stages=0)

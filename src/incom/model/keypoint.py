@@ -22,14 +22,60 @@ class PointKeypoint(nn.Module):
     segmentation head), so a score can depend on the rest of the scene (which of two boxes, where the table
     is); without it a point is scored alone, which suffices for a uniquely coloured target. ``fourier``: the
     position also enters as sin/cos at this many periods from 0.05 to 8 m (PositionEncoder's), so a score can
-    pick out a narrow band (a few cm above the table) without large weights."""
+    pick out a narrow band (a few cm above the table) without large weights. ``stages`` > 1: each later stage
+    scores the points again with their positions also taken from the previous stage's keypoint (Act3D's
+    coarse-to-fine), so a score can say "a few cm nearer the robot than the table's middle" wherever the
+    table stands in the base frame; only the last stage's keypoint is returned (and trained)."""
 
-    def __init__(self, use_rgb: bool = True, hidden: int = 64, context: bool = False, fourier: int = 0):
+    def __init__(self, use_rgb: bool = True, hidden: int = 64, context: bool = False, fourier: int = 0,
+                 stages: int = 1):
         super().__init__()
+        if stages < 1:
+            raise ValueError(f"PointKeypoint: stages must be >= 1, got {stages}")
         self.use_rgb, self.context = use_rgb, context
         periods = torch.logspace(math.log10(0.05), math.log10(8.0), fourier)
         self.register_buffer("freqs", 2 * math.pi / periods, persistent=False)
         width = (6 if use_rgb else 3) + 6 * fourier
+        self.first = _Scorer(width, hidden, context)
+        relative = width + 3 + 6 * fourier  # + the position from the last stage's keypoint
+        self.refine = nn.ModuleList(_Scorer(relative, hidden, context) for _ in range(stages - 1))
+
+    def _position(self, xyz: torch.Tensor) -> torch.Tensor:
+        """Positions (m) as the scorer reads them: / 2 m, and sin/cos at ``fourier`` periods."""
+        if not len(self.freqs):
+            return xyz / 2
+        ang = (xyz.unsqueeze(-1) * self.freqs).flatten(-2)
+        return torch.cat((xyz / 2, ang.sin(), ang.cos()), -1)
+
+    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor | None, mask: torch.Tensor) -> torch.Tensor:
+        feats = self._position(xyz)
+        if self.use_rgb:
+            feats = torch.cat(((rgb - 0.5) * 4, feats), -1)
+        keypoint = _mean(xyz, self.first(feats, mask), mask)
+        for scorer in self.refine:
+            own = torch.cat((feats, self._position(xyz - keypoint[:, None])), -1)
+            keypoint = _mean(xyz, scorer(own, mask), mask)
+        return keypoint
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # The first stage's weights were the module's own before ``stages`` (local.*, score.*).
+        for key in [k for k in state_dict if k.startswith((prefix + "local.", prefix + "score."))]:
+            state_dict[prefix + "first." + key[len(prefix):]] = state_dict.pop(key)
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+def _mean(xyz: torch.Tensor, scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """The points' mean under the softmax of their scores (masked points weigh nothing)."""
+    weights = scores.masked_fill(~mask, float("-inf")).softmax(-1)
+    return (weights[..., None] * xyz).sum(1)
+
+
+class _Scorer(nn.Module):
+    """Per-point features -> one score a point; with ``context`` also from the cloud's max-pooled features."""
+
+    def __init__(self, width: int, hidden: int, context: bool):
+        super().__init__()
+        self.context = context
         if context:
             self.local = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden),
                                        nn.GELU())
@@ -38,16 +84,9 @@ class PointKeypoint(nn.Module):
             self.score = nn.Sequential(nn.Linear(width, hidden), nn.GELU(), nn.Linear(hidden, hidden),
                                        nn.GELU(), nn.Linear(hidden, 1))
 
-    def forward(self, xyz: torch.Tensor, rgb: torch.Tensor | None, mask: torch.Tensor) -> torch.Tensor:
-        feats = xyz / 2
-        if len(self.freqs):
-            ang = (xyz.unsqueeze(-1) * self.freqs).flatten(-2)
-            feats = torch.cat((feats, ang.sin(), ang.cos()), -1)
-        if self.use_rgb:
-            feats = torch.cat(((rgb - 0.5) * 4, feats), -1)
+    def forward(self, feats: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         if self.context:
             local = self.local(feats)
             scene = local.masked_fill(~mask[..., None], float("-inf")).amax(1, keepdim=True)
             feats = torch.cat((local, scene.expand_as(local)), -1)
-        weights = self.score(feats)[..., 0].masked_fill(~mask, float("-inf")).softmax(-1)
-        return (weights[..., None] * xyz).sum(1)
+        return self.score(feats)[..., 0]

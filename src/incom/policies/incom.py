@@ -131,6 +131,7 @@ class InComConfig(PolicyConfig):
     keypoint_weight: float = ranged(1.0, lo=0, lo_open=True)
     keypoint_context: bool = False  # each point scored with the cloud's pooled features too (PointKeypoint)
     keypoint_fourier: int = ranged(0, lo=0)  # sin/cos position features at this many periods (PointKeypoint)
+    keypoint_stages: int = ranged(1, lo=1)  # coarse-to-fine: later stages also read positions from the last
     # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
     # and steps it learns pick's cube far slower than the policy its actions (keypoint_probe.py).
     keypoint_lr_scale: float = ranged(1.0, lo=0, lo_open=True)
@@ -232,7 +233,8 @@ class InComPolicy(Policy):
             self.head = FlowHead(net, self.layout, c.horizon, c.flow_steps, c.flow_temperature,
                                  c.flow_prediction, c.flow_samples, c.flow_draws, c.flow_time)
         self.keypoint = (PointKeypoint(c.points.use_rgb, context=c.keypoint_context,
-                                       fourier=c.keypoint_fourier) if c.keypoint_target else None)
+                                       fourier=c.keypoint_fourier, stages=c.keypoint_stages)
+                         if c.keypoint_target else None)
         self.keypoint_in = nn.Linear(3, D) if c.keypoint_target else None
         # The demos' mean target, set by the first training batch: the head reads the keypoint from there.
         self.register_buffer("keypoint_centre", torch.zeros(3) if c.keypoint_target else None)
