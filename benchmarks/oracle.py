@@ -62,8 +62,10 @@ from incom.model.keypoint import PointKeypoint
 from incom.policies.base import read_policy_meta, register_policy
 from incom.policies.incom import InComPolicy
 
-KEYS = {"obj_pose_wrt_base": 7, "obj_pos_wrt_base": 3, "goal_pos_wrt_base": 3}  # privileged value -> width
-SOURCES = {"obj_pos_wrt_base": "obj_pose_wrt_base"}  # a value that is the first entries of another extra
+# privileged value -> its width; obj_pos_yaw4: xyz + (cos 4ψ, sin 4ψ) of the yaw ψ (a box looks the same
+# every quarter turn), what a grasp needs of the pose
+KEYS = {"obj_pose_wrt_base": 7, "obj_pos_wrt_base": 3, "obj_pos_yaw4_wrt_base": 5, "goal_pos_wrt_base": 3}
+SOURCES = {"obj_pos_wrt_base": "obj_pose_wrt_base", "obj_pos_yaw4_wrt_base": "obj_pose_wrt_base"}
 KEY = "obj_pose_wrt_base"
 AUX_WEIGHT: float | None = None  # --aux: the value is a training target of incom_aux, not an input
 AUX_UNIT = 0.1  # m: the auxiliary loss is the readout's squared error in units of 10 cm
@@ -82,8 +84,14 @@ def source() -> str:
 
 
 def privileged(value):
-    """``KEY``'s entries of its source's (last axis) ``value``."""
-    return value[..., :KEYS[KEY]]
+    """``KEY``'s entries of its source's (last axis) ``value`` (a pose: xyz, wxyz)."""
+    value = np.asarray(value)
+    if KEY != "obj_pos_yaw4_wrt_base":
+        return value[..., :KEYS[KEY]]
+    w, x, y, z = np.moveaxis(value[..., 3:7], -1, 0)
+    yaw = np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return np.concatenate((value[..., :3], np.stack((np.cos(4 * yaw), np.sin(4 * yaw)), -1)), -1).astype(
+        value.dtype)
 
 
 class OracleDataset(ManiSkillH5Dataset):

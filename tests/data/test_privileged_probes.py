@@ -45,6 +45,19 @@ def test_oracle_proprio_ends_with_the_privileged_key_of_the_same_step(demo_h5, m
     np.testing.assert_array_equal(out[plain.proprio_dim:].numpy(), want)
 
 
+def test_the_yaw_key_is_the_objects_xyz_and_its_yaw_modulo_a_quarter_turn(monkeypatch):
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "KEY", "obj_pos_yaw4_wrt_base")
+    yaws = np.array([0.3, 0.3 + np.pi / 2, -0.5])
+    poses = np.concatenate((np.tile([0.6, -0.1, 0.64], (3, 1)),
+                            np.stack((np.cos(yaws / 2), 0 * yaws, 0 * yaws, np.sin(yaws / 2)), -1)), -1)
+    out = oracle.privileged(poses.astype(np.float32))
+    assert out.shape == (3, oracle.KEYS["obj_pos_yaw4_wrt_base"]) and out.dtype == np.float32
+    np.testing.assert_allclose(out[:, :3], poses[:, :3], rtol=1e-6)
+    np.testing.assert_allclose(out[:, 3:], np.stack((np.cos(4 * yaws), np.sin(4 * yaws)), -1), atol=1e-5)
+    np.testing.assert_allclose(out[0], out[1], atol=1e-5)  # a quarter turn looks the same
+
+
 @pytest.mark.parametrize("argv, message", [(["--key", "obj_goal", "train"], "--key must be one of"),
                                            (["--key"], "--key needs a value"),
                                            (["--aux"], "--aux needs a loss weight"),
