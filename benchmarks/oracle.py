@@ -11,9 +11,10 @@ takes seconds. Arguments after the subcommand go to `incom train` / `incom eval`
   python benchmarks/oracle.py eval --run runs/pick/oracle --task pick --episodes 20 --seeds 1 --execute 4
 
 ``--key goal_pos_wrt_base`` (before the subcommand) appends place's goal position instead of the object's
-pose; ``--key obj_pos_wrt_base`` only the object's xyz, ``--key obj_pos_yaw4_wrt_base`` its xyz and yaw
-(cos 4ψ, sin 4ψ): which part of the pose does the grasp need? ``--zero-history`` (first) hands the `mlp` an all-zero
-action history in training and evaluation: does the oracle copy its own past actions (BC's copycat failure)?
+pose; ``--key obj_pos_wrt_base`` only the object's xyz, ``--key obj_pos_yaw4_wrt_base`` its xyz and yaw (cos
+4ψ, sin 4ψ): which part of the pose does the grasp need? ``--zero-history`` (first) hands the `mlp` an all-
+zero action history in training and evaluation: does the oracle copy its own past actions (BC's copycat
+failure)?
 
 ``--aux W`` (before the subcommand) asks instead whether InCoM's perception path *can* carry that position: it
 is not an input but a training-only target of ``incom_aux`` (InCoM + one learnt query attending to its voxel
@@ -32,9 +33,10 @@ head learns on what the oracle had, the readout learns beside it) and the readou
 ``--relay READER`` (before ``eval``, after ``--aux W`` when READER is an ``incom_aux`` run) evaluates an
 oracle run on the plain env, its proprio's last entries filled by READER's estimate instead of the true value:
 an ``incom_aux`` run's readout, an InCoM run's keypoint (``keypoint_target``; no ``--aux`` then; the env
-renders what that run reads), or ``colour`` (the mean of the cloud's points of the disc's rendered colour; a hand-made detector).
-Does a position read from the observation place (or pick, into a ``--key obj_pos_wrt_base`` oracle) as the
-true one does? ``score --reader colour`` scores that detector like a readout:
+renders what that run reads), or ``colour`` (the mean of the cloud's points of the disc's rendered colour; a
+hand-made detector). Does a position read from the observation place (or pick, into a ``--key
+obj_pos_wrt_base`` oracle) as the true one does? ``score --reader colour`` scores that detector like a
+readout:
 
   python benchmarks/oracle.py --key goal_pos_wrt_base --relay colour eval --run ORACLE_RUN --task TASK ...
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 --relay AUX_RUN eval --run ORACLE_RUN ...
