@@ -6,6 +6,7 @@ Quick-start hyper-parameters differ from the paper's (lr 3e-4, 100 warm-up steps
 because a few thousand steps on a CPU cannot afford the paper's 1e-4 with 1000 warm-up steps; lr 1e-3 fitted
 the demos better and did worse in closed loop (benchmarks/results/learning.md). The flow sampler's temperature
 is the tiny preset's (``--flow-temperature`` overrides it). ``--perturb`` (DART demos) is off: it did worse.
+Pick, where the policy must find the object, takes 50 demos and ``TASK_SETS``'s recipe (before ``--set``).
 """
 
 from __future__ import annotations
@@ -22,6 +23,12 @@ from incom.envs import TASKS
 
 HOLD = {"pick": 30, "place": 30, "place_wide": 30}  # MS-HAB's pick/place success: arm at rest, robot static
 SAMPLE_CACHE_MB = 3000  # every sample of 50 demos (~0.26 MB each): later epochs skip decoding and fusion
+DEMOS = {"pick": 50}
+# Pick's recipe (benchmarks/results/pick.md sections 7-9): ground removed and FPS points, so the cube is in
+# the cloud; the two-stage keypoint, supervised by the cube's privileged position in training; the dense head.
+TASK_SETS = {"pick": ("decoder=dense", "points.min_z=0.05", "points.sampler=fps",
+                      "keypoint_target=obj_pose_wrt_base", "keypoint_context=true", "keypoint_fourier=8",
+                      "keypoint_lr_scale=10", "keypoint_stages=2")}
 
 
 def cli(argv: list[str]) -> int:
@@ -31,7 +38,7 @@ def cli(argv: list[str]) -> int:
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--task", default="close", choices=TASKS)
-    p.add_argument("--demos", type=int, default=30)
+    p.add_argument("--demos", type=int, default=None, help="demos to collect (default 50 for pick, else 30)")
     p.add_argument("--steps", type=int, default=2400, help="training steps")
     p.add_argument("--hold", type=int, default=None,
                    help="collect --hold: steps recorded past the first success (default 30 for pick/place, "
@@ -64,7 +71,8 @@ def main(args) -> int:
     demos, run, result = out / "demos", out / "run", out / "eval" / f"{args.task}.json"
     timings: dict[str, float] = {}
     hold = args.hold if args.hold is not None else HOLD.get(args.task, 0)
-    stage("collect", ["collect", "--task", args.task, "--episodes", str(args.demos), "--out", str(demos),
+    n_demos = args.demos if args.demos is not None else DEMOS.get(args.task, 30)
+    stage("collect", ["collect", "--task", args.task, "--episodes", str(n_demos), "--out", str(demos),
                       "--workers", str(args.workers), "--perturb", str(args.perturb), "--hold", str(hold)],
           timings)
     train = ["train", "--data", str(demos), "--preset", "tiny", "--out", str(run), "--steps", str(args.steps),
@@ -73,7 +81,7 @@ def main(args) -> int:
              "--sample-cache-mb", str(SAMPLE_CACHE_MB)]
     if args.flow_temperature is not None:
         train += ["--set", f"flow_temperature={args.flow_temperature}"]
-    for item in args.set:
+    for item in (*TASK_SETS.get(args.task, ()), *args.set):
         train += ["--set", item]
     if (run / "checkpoints").exists():
         train.append("--resume")

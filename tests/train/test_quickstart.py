@@ -31,6 +31,7 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     assert [c[0] for c in calls] == ["collect", "train", "eval", "plot"]
     collect, train, evaluate = calls[:3]
     assert collect[collect.index("--perturb") + 1] == "0.0" and collect[collect.index("--hold") + 1] == "0"
+    assert collect[collect.index("--episodes") + 1] == "30" and "--set" not in train
     assert not any("flow_temperature" in a for a in train) and "--resume" not in train  # the preset's
     assert evaluate[evaluate.index("--episodes") + 1] == "20"
     assert "success 25% over 20 episodes" in capsys.readouterr().out
@@ -44,6 +45,16 @@ def test_stages_flags_resume_and_summary(tmp_path, monkeypatch, capsys):
     assert run(tmp_path, ["--flow-temperature", "0"]) == 0 and "flow_temperature=0.0" in calls[1]
     calls.clear()
     assert run(tmp_path, ["--task", "pick"]) == 0 and calls[0][calls[0].index("--hold") + 1] == "30"
+    assert calls[0][calls[0].index("--episodes") + 1] == "50"
+    assert sets_of(calls[1]) == list(qs.TASK_SETS["pick"])  # pick's recipe
+    calls.clear()
+    assert run(tmp_path, ["--task", "pick", "--demos", "3", "--set", "keypoint_stages=1"]) == 0
+    assert calls[0][calls[0].index("--episodes") + 1] == "3"
+    assert sets_of(calls[1]) == [*qs.TASK_SETS["pick"], "keypoint_stages=1"]  # yours come last: they win
+
+
+def sets_of(argv: list[str]) -> list[str]:
+    return [argv[i + 1] for i, a in enumerate(argv) if a == "--set"]
 
 
 def test_failing_stage_is_named(tmp_path, monkeypatch):
