@@ -23,7 +23,7 @@ from tqdm import tqdm
 from incom.batch import TARGET_PREFIX
 from incom.config import parse_overrides, replace
 from incom.data import make_dataset
-from incom.model.keypoint import UNIT, PointKeypoint
+from incom.model.keypoint import UNIT, PointKeypoint, near_target_loss
 from incom.policies import policy_class
 
 FIELDS = ("point_cloud", "point_rgb", "point_mask")
@@ -39,8 +39,10 @@ def load_frames(ds, index: list[int], key: str) -> dict[str, torch.Tensor]:
 
 
 def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int,
-          context: bool = False, fourier: int = 0, stages: int = 1) -> PointKeypoint:
-    """The keypoint's loss as InCoM computes it (squared error in 10 cm units) on random batches."""
+          context: bool = False, fourier: int = 0, stages: int = 1, near: float = 0.0,
+          radius: float = 0.04) -> PointKeypoint:
+    """The keypoint's loss as InCoM computes it (squared error in 10 cm units, + ``near`` x
+    ``near_target_loss`` at ``radius``) on random batches."""
     torch.manual_seed(seed)
     kp = PointKeypoint(context=context, fourier=fourier, stages=stages)
     opt = torch.optim.Adam(kp.parameters(), lr=lr)
@@ -48,14 +50,23 @@ def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: 
     bar = tqdm(range(steps), desc="keypoint", unit="step")
     for step in bar:
         i = torch.randint(n, (batch_size,))
-        pos = kp(frames["point_cloud"][i].float(), frames["point_rgb"][i].float(), frames["point_mask"][i])
-        loss = ((pos - frames[key][i, :3]) / UNIT).pow(2).mean()
+        xyz, mask, target = frames["point_cloud"][i].float(), frames["point_mask"][i], frames[key][i, :3]
+        pos, weights = kp.stage_weights(xyz, frames["point_rgb"][i].float(), mask)
+        loss = ((pos - target) / UNIT).pow(2).mean()
+        if near:
+            loss = loss + near * near_target_loss(weights, xyz, mask, target, radius)
         opt.zero_grad()
         loss.backward()
         opt.step()
         if step % 100 == 0:
             bar.set_postfix(loss=f"{loss.item():.3f}")
     return kp.eval()
+
+
+def parse_variant(text: str) -> list[str]:
+    """CONTEXT:FOURIER[:STAGES[:NEAR]] -> its four fields, the missing ones at their defaults."""
+    parts = text.split(":")
+    return parts + ["off", "0", "1", "0"][len(parts):]
 
 
 def main() -> int:
@@ -70,9 +81,11 @@ def main() -> int:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--stride", type=int, default=5)
     p.add_argument("--seed", type=int, default=1)
-    p.add_argument("--variants", nargs="+", default=["off:0"], metavar="CONTEXT:FOURIER[:STAGES]",
+    p.add_argument("--variants", nargs="+", default=["off:0"], metavar="CONTEXT:FOURIER[:STAGES[:NEAR]]",
                    help="keypoints to train on the same loaded frames: keypoint_context (on|off) : "
-                        "keypoint_fourier (an int) [: keypoint_stages, default 1], e.g. off:0 on:8 on:8:2")
+                        "keypoint_fourier (an int) [: keypoint_stages, default 1 [: keypoint_near weight, "
+                        "default 0]], e.g. off:0 on:8 on:8:2 on:8:2:1")
+    p.add_argument("--radius", type=float, default=0.04, help="keypoint_near_radius (m)")
     a = p.parse_args()
     config = replace(policy_class("incom").preset_config("tiny"),
                      **{**parse_overrides(a.set), "keypoint_target": a.key})
@@ -84,19 +97,21 @@ def main() -> int:
     xyz, _, grasped = object_xy(held, a.key)
     scored = oracle.scored_frames(held, a.key, grasped, a.stride)
     for variant in a.variants:
-        context, fourier, stages = (variant.split(":") + ["1"])[:3]
+        context, fourier, stages, near = parse_variant(variant)
         kp = train(frames, key, a.steps, a.batch_size, a.lr, a.seed, context == "on", int(fourier),
-                   int(stages))
+                   int(stages), float(near), a.radius)
 
         def read(b, kp=kp):
             return kp(b["point_cloud"].float(), b["point_rgb"].float(), b["point_mask"])
 
         pred, rows, qpos = oracle.read_frames(read, held, scored)
-        print(f"\nkeypoint_context={context} keypoint_fourier={fourier} keypoint_stages={stages}: trained on "
+        print(f"\nkeypoint_context={context} keypoint_fourier={fourier} keypoint_stages={stages} "
+              f"keypoint_near={near} (radius {a.radius}): trained on "
               f"{len(index)} frames of {a.data} ({a.steps} x {a.batch_size}, lr {a.lr}, seed {a.seed}; "
               f"--set {' '.join(a.set) or '(preset)'})")
         oracle.print_scores(f"PointKeypoint on {a.heldout}", a.key, xyz, pred, rows, qpos,
-                            f"keypoint ({a.key}, context {context}, fourier {fourier}, stages {stages})")
+                            f"keypoint ({a.key}, context {context}, fourier {fourier}, stages {stages}, "
+                            f"near {near})")
     return 0
 
 

@@ -203,3 +203,39 @@ def test_a_one_stage_keypoints_weights_load_from_before_stages_and_stages_are_ch
     torch.testing.assert_close(new(xyz, rgb, mask), old(xyz, rgb, mask))
     with pytest.raises(ValueError, match="stages must be >= 1"):
         PointKeypoint(stages=0)
+
+
+def test_the_near_target_term_is_the_log_weight_on_the_points_near_the_target():
+    from incom.model.keypoint import near_target_loss
+    xyz = torch.tensor([[[0.0, 0, 0], [0.01, 0, 0], [1.0, 0, 0], [2.0, 0, 0]],
+                        [[5.0, 0, 0], [6.0, 0, 0], [7.0, 0, 0], [8.0, 0, 0]]])
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    target = torch.zeros(2, 3)  # frame 1 has no point near it: it does not count
+    uniform = torch.full((2, 4), 0.25)
+    peaked = torch.tensor([[0.5, 0.5, 0.0, 0.0], [0.25] * 4])
+    torch.testing.assert_close(near_target_loss([uniform], xyz, mask, target, 0.04), -torch.tensor(0.5).log())
+    torch.testing.assert_close(near_target_loss([peaked], xyz, mask, target, 0.04), torch.tensor(0.0))
+    both = near_target_loss([uniform, peaked], xyz, mask, target, 0.04)  # the stages' mean
+    torch.testing.assert_close(both, -torch.tensor(0.5).log() / 2)
+    mask[0, :2] = False  # the near points are padding: no frame counts
+    assert near_target_loss([uniform], xyz, mask, target, 0.04) == 0
+
+
+def test_forward_adds_the_near_target_term_and_it_raises_the_points_near_the_target():
+    from incom.model.keypoint import near_target_loss
+    p = policy(keypoint_near=0.5, keypoint_stages=2)
+    b = batch()
+    loss, logs = p(b)
+    prepared = p.prepare_batch(b, train=True)
+    weights = p._keypoint_and_weights(prepared)[1]
+    near = near_target_loss(weights, prepared["point_cloud"], prepared["point_mask"], b[TARGET], 0.04)
+    assert near > 0 and torch.allclose(logs["loss/keypoint_near"], near, atol=1e-6)
+    rest = logs["loss/flow"] + logs["loss/scale"] + 0.01 * logs["loss/align"]
+    assert torch.allclose(loss, rest + logs["loss/keypoint"] + 0.5 * near, atol=1e-5)
+    p.zero_grad()
+    near.backward()
+    opt = torch.optim.SGD(p.keypoint.parameters(), lr=1.0)
+    opt.step()
+    after = near_target_loss(p._keypoint_and_weights(prepared)[1], prepared["point_cloud"],
+                             prepared["point_mask"], b[TARGET], 0.04)
+    assert after < near

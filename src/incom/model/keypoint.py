@@ -48,14 +48,21 @@ class PointKeypoint(nn.Module):
         return torch.cat((xyz / 2, ang.sin(), ang.cos()), -1)
 
     def forward(self, xyz: torch.Tensor, rgb: torch.Tensor | None, mask: torch.Tensor) -> torch.Tensor:
+        return self.stage_weights(xyz, rgb, mask)[0]
+
+    def stage_weights(self, xyz: torch.Tensor, rgb: torch.Tensor | None,
+                      mask: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """The keypoint and each stage's (B, N) point weights (for :func:`near_target_loss`)."""
         feats = self._position(xyz)
         if self.use_rgb:
             feats = torch.cat(((rgb - 0.5) * 4, feats), -1)
-        keypoint = _mean(xyz, self.first(feats, mask), mask)
+        weights = [_softmax(self.first(feats, mask), mask)]
+        keypoint = (weights[-1][..., None] * xyz).sum(1)
         for scorer in self.refine:
             own = torch.cat((feats, self._position(xyz - keypoint[:, None])), -1)
-            keypoint = _mean(xyz, scorer(own, mask), mask)
-        return keypoint
+            weights.append(_softmax(scorer(own, mask), mask))
+            keypoint = (weights[-1][..., None] * xyz).sum(1)
+        return keypoint, weights
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
         # The first stage's weights were the module's own before ``stages`` (local.*, score.*).
@@ -64,10 +71,23 @@ class PointKeypoint(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
-def _mean(xyz: torch.Tensor, scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """The points' mean under the softmax of their scores (masked points weigh nothing)."""
-    weights = scores.masked_fill(~mask, float("-inf")).softmax(-1)
-    return (weights[..., None] * xyz).sum(1)
+def _softmax(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Point weights: the softmax of their scores; masked points weigh nothing."""
+    return scores.masked_fill(~mask, float("-inf")).softmax(-1)
+
+
+def near_target_loss(weights: list[torch.Tensor], xyz: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
+                     radius: float) -> torch.Tensor:
+    """-log of the weight each stage puts on the points within ``radius`` of ``target`` (B, 3), averaged over
+    the stages and the frames that have such a point (0 if none has). The squared error alone hardly moves a
+    point that weighs ~1/N: a far object's one or two points get little gradient until the keypoint is near
+    them; this term raises them directly (a heatmap's cross-entropy)."""
+    near = ((xyz - target[:, None]).norm(dim=-1) < radius) & mask
+    seen = near.any(1)
+    if not seen.any():
+        return xyz.new_zeros(())
+    losses = [-(w * near).sum(1)[seen].clamp_min(1e-8).log().mean() for w in weights]
+    return torch.stack(losses).mean()
 
 
 class _Scorer(nn.Module):

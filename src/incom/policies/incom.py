@@ -20,7 +20,7 @@ from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import PREDICTIONS, TIMES, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
-from incom.model.keypoint import UNIT, PointKeypoint
+from incom.model.keypoint import UNIT, PointKeypoint, near_target_loss
 from incom.model.point_plan import PointPlanner, batch_plan
 from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
 from incom.model.posenc import PositionEncoder
@@ -132,6 +132,10 @@ class InComConfig(PolicyConfig):
     keypoint_context: bool = False  # each point scored with the cloud's pooled features too (PointKeypoint)
     keypoint_fourier: int = ranged(0, lo=0)  # sin/cos position features at this many periods (PointKeypoint)
     keypoint_stages: int = ranged(1, lo=1)  # coarse-to-fine: later stages also read positions from the last
+    # Weight of the keypoint's near-target term (keypoint.near_target_loss: -log of the weight on the points
+    # within keypoint_near_radius m of the target); 0 = the squared error alone.
+    keypoint_near: float = ranged(0.0, lo=0)
+    keypoint_near_radius: float = ranged(0.04, lo=0, lo_open=True)
     # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
     # and steps it learns pick's cube far slower than the policy its actions (keypoint_probe.py).
     keypoint_lr_scale: float = ranged(1.0, lo=0, lo_open=True)
@@ -294,13 +298,19 @@ class InComPolicy(Policy):
 
     def keypoint_position(self, batch: Batch) -> torch.Tensor:
         """(B, 3) the soft keypoint (metres, base frame) of a prepared batch's points (keypoint_target)."""
+        return self._keypoint_and_weights(batch)[0]
+
+    def _keypoint_and_weights(self, batch: Batch) -> tuple[torch.Tensor, list[torch.Tensor]]:
         if self.keypoint is None:
             raise ValueError("this InCoM has no keypoint: its config sets no keypoint_target")
+        rgb = batch["point_rgb"].float() if self.keypoint.use_rgb else None
+        return self.keypoint.stage_weights(batch["point_cloud"].float(), rgb, self._point_mask(batch))
+
+    def _point_mask(self, batch: Batch) -> torch.Tensor:
         mask = batch.get("point_mask")
         if mask is None:
             mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
-        rgb = batch["point_rgb"].float() if self.keypoint.use_rgb else None
-        return self.keypoint(batch["point_cloud"].float(), rgb, mask)
+        return mask
 
     def optimizer_groups(self, lr: float) -> list[dict]:
         """The keypoint's parameters at ``keypoint_lr_scale`` x ``lr``, the rest at ``lr``."""
@@ -314,12 +324,13 @@ class InComPolicy(Policy):
     def _with_keypoint(self, batch: Batch, enc: dict) -> dict:
         """``enc`` with the keypoint and its token appended to c (and added to the global vector); the head's
         copy is detached, so only the keypoint loss trains it."""
-        kp = self.keypoint_position(batch)
+        kp, weights = self._keypoint_and_weights(batch)
         fed = self.keypoint_in((kp.detach() - self.keypoint_centre) / UNIT)
         cond = torch.cat((enc["cond"], fed[:, None]), 1)
         cond_mask = torch.cat((enc["cond_mask"], enc["cond_mask"][:, :1].new_ones(len(kp), 1)), 1)
         glob = None if enc["glob"] is None else enc["glob"] + fed
-        return {**enc, "cond": cond, "cond_mask": cond_mask, "glob": glob, "keypoint": kp}
+        return {**enc, "cond": cond, "cond_mask": cond_mask, "glob": glob, "keypoint": kp,
+                "keypoint_weights": weights}
 
     def _keypoint_target(self, batch: Batch) -> torch.Tensor:
         """(B, 3) the batch's privileged position; the first training batch also sets the keypoint centre."""
@@ -337,9 +348,7 @@ class InComPolicy(Policy):
     def voxel_tokens(self, batch: Batch) -> list[TokenSet]:
         """The sparse encoder's [S, M, D] token sets of the batch's points (the voxels that reach c), through
         the batch's point plan when it carries one."""
-        pts_mask = batch.get("point_mask")
-        if pts_mask is None:
-            pts_mask = torch.ones(batch["point_cloud"].shape[:2], dtype=torch.bool, device=self.device)
+        pts_mask = self._point_mask(batch)
         plan = batch_plan(batch)
         anchor = None if plan is not None else self.points.planner.anchor(batch.get("proprio"))
         return self.points(batch["point_cloud"].float(), batch.get("point_rgb"), pts_mask, plan=plan,
@@ -405,13 +414,23 @@ class InComPolicy(Policy):
             logs["loss/align"] = enc["align"].detach()
             logs["align/sinkhorn_err"] = self.fusion.sinkhorn_err
         if kp_target is not None:
-            err = enc["keypoint"] - kp_target
-            l_kp = (err / UNIT).pow(2).mean()
-            total = total + c.keypoint_weight * l_kp
-            logs["loss/keypoint"], logs["keypoint/error_m"] = l_kp.detach(), err.detach().norm(dim=-1).mean()
+            total = total + c.keypoint_weight * self._keypoint_loss(batch, enc, kp_target, logs)
         logs["loss/total"] = total.detach()
         logs["w_t"] = enc["w"].detach()
         return total, logs
+
+    def _keypoint_loss(self, batch: Batch, enc: dict, target: torch.Tensor, logs: dict):
+        """The keypoint's squared error in ``UNIT`` (+ ``keypoint_near`` x the near-target term); logs them."""
+        c = self.config
+        err = enc["keypoint"] - target
+        loss = (err / UNIT).pow(2).mean()
+        logs["loss/keypoint"], logs["keypoint/error_m"] = loss.detach(), err.detach().norm(dim=-1).mean()
+        if c.keypoint_near:
+            near = near_target_loss(enc["keypoint_weights"], batch["point_cloud"].float(),
+                                    self._point_mask(batch), target, c.keypoint_near_radius)
+            logs["loss/keypoint_near"] = near.detach()
+            loss = loss + c.keypoint_near * near
+        return loss
 
     # --- inference -----------------------------------------------------------------------------------------
     def _predict_chunk(self, obs: Batch, generator: torch.Generator | None,
