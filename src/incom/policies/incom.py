@@ -419,8 +419,8 @@ class InComPolicy(Policy):
         logs["w_t"] = enc["w"].detach()
         return total, logs
 
-    def _keypoint_loss(self, batch: Batch, enc: dict, target: torch.Tensor, logs: dict):
-        """The keypoint's squared error in ``UNIT`` (+ ``keypoint_near`` x the near-target term); logs them."""
+    def _keypoint_loss(self, batch: Batch, enc: dict, target: torch.Tensor, logs: dict) -> torch.Tensor:
+        """The keypoint's squared error in ``UNIT`` (+ ``keypoint_near`` x the near-target term), logged."""
         c = self.config
         err = enc["keypoint"] - target
         loss = (err / UNIT).pow(2).mean()
