@@ -25,7 +25,8 @@ class PointKeypoint(nn.Module):
     pick out a narrow band (a few cm above the table) without large weights. ``stages`` > 1: each later stage
     scores the points again with their positions also taken from the previous stage's keypoint (Act3D's
     coarse-to-fine), so a score can say "a few cm nearer the robot than the table's middle" wherever the
-    table stands in the base frame; only the last stage's keypoint is returned (and trained)."""
+    table stands in the base frame; the last stage's keypoint is the answer (``stage_weights`` also gives
+    every stage's point weights, which ``near_target_loss`` reads)."""
 
     def __init__(self, use_rgb: bool = True, hidden: int = 64, context: bool = False, fourier: int = 0,
                  stages: int = 1):
