@@ -133,7 +133,8 @@ class InComConfig(PolicyConfig):
     keypoint_fourier: int = ranged(0, lo=0)  # sin/cos position features at this many periods (PointKeypoint)
     keypoint_stages: int = ranged(1, lo=1)  # coarse-to-fine: later stages also read positions from the last
     # Weight of the keypoint's near-target term (keypoint.near_target_loss: -log of the weight on the points
-    # within keypoint_near_radius m of the target); 0 = the squared error alone.
+    # within keypoint_near_radius m of the target); 0 = the squared error alone (pick.md section 9: it finds
+    # a far cube on the probe, and the closed loop then drops it and does not hold still).
     keypoint_near: float = ranged(0.0, lo=0)
     keypoint_near_radius: float = ranged(0.04, lo=0, lo_open=True)
     # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
