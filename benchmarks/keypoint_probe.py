@@ -23,7 +23,7 @@ from tqdm import tqdm
 from incom.batch import TARGET_PREFIX
 from incom.config import parse_overrides, replace
 from incom.data import make_dataset
-from incom.model.keypoint import UNIT, PointKeypoint, near_target_loss
+from incom.model.keypoint import PointKeypoint, keypoint_loss
 from incom.policies import policy_class
 
 FIELDS = ("point_cloud", "point_rgb", "point_mask")
@@ -41,8 +41,8 @@ def load_frames(ds, index: list[int], key: str) -> dict[str, torch.Tensor]:
 def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int,
           context: bool = False, fourier: int = 0, stages: int = 1, near: float = 0.0,
           radius: float = 0.04) -> PointKeypoint:
-    """The keypoint's loss as InCoM computes it (squared error in 10 cm units, + ``near`` x
-    ``near_target_loss`` at ``radius``) on random batches."""
+    """The keypoint's loss as InCoM computes it (``keypoint_loss``: squared error in 10 cm units, + ``near`` x
+    the near-target term at ``radius``) on random batches."""
     torch.manual_seed(seed)
     kp = PointKeypoint(context=context, fourier=fourier, stages=stages)
     opt = torch.optim.Adam(kp.parameters(), lr=lr)
@@ -52,9 +52,7 @@ def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: 
         i = torch.randint(n, (batch_size,))
         xyz, mask, target = frames["point_cloud"][i].float(), frames["point_mask"][i], frames[key][i, :3]
         pos, weights = kp.stage_weights(xyz, frames["point_rgb"][i].float(), mask)
-        loss = ((pos - target) / UNIT).pow(2).mean()
-        if near:
-            loss = loss + near * near_target_loss(weights, xyz, mask, target, radius)
+        loss = keypoint_loss(pos, weights, xyz, mask, target, near, radius)["loss"]
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -77,6 +77,17 @@ def _softmax(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return scores.masked_fill(~mask, float("-inf")).softmax(-1)
 
 
+def keypoint_loss(keypoint: torch.Tensor, weights: list[torch.Tensor], xyz: torch.Tensor, mask: torch.Tensor,
+                  target: torch.Tensor, near: float = 0.0, radius: float = 0.04) -> dict[str, torch.Tensor]:
+    """The keypoint's training loss: its squared error in ``UNIT`` + ``near`` x :func:`near_target_loss`;
+    ``{"loss", "squared", "near"}`` (``near`` only when its weight is set)."""
+    squared = ((keypoint - target) / UNIT).pow(2).mean()
+    if not near:
+        return {"loss": squared, "squared": squared}
+    term = near_target_loss(weights, xyz, mask, target, radius)
+    return {"loss": squared + near * term, "squared": squared, "near": term}
+
+
 def near_target_loss(weights: list[torch.Tensor], xyz: torch.Tensor, mask: torch.Tensor, target: torch.Tensor,
                      radius: float) -> torch.Tensor:
     """-log of the weight each stage puts on the points within ``radius`` of ``target`` (B, 3), averaged over

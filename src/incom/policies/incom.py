@@ -20,7 +20,7 @@ from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import PREDICTIONS, TIMES, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
-from incom.model.keypoint import UNIT, PointKeypoint, near_target_loss
+from incom.model.keypoint import UNIT, PointKeypoint, keypoint_loss
 from incom.model.point_plan import PointPlanner, batch_plan
 from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
 from incom.model.posenc import PositionEncoder
@@ -421,17 +421,15 @@ class InComPolicy(Policy):
         return total, logs
 
     def _keypoint_loss(self, batch: Batch, enc: dict, target: torch.Tensor, logs: dict) -> torch.Tensor:
-        """The keypoint's squared error in ``UNIT`` (+ ``keypoint_near`` x the near-target term), logged."""
+        """``keypoint.keypoint_loss`` of the encoded keypoint, its parts logged."""
         c = self.config
-        err = enc["keypoint"] - target
-        loss = (err / UNIT).pow(2).mean()
-        logs["loss/keypoint"], logs["keypoint/error_m"] = loss.detach(), err.detach().norm(dim=-1).mean()
-        if c.keypoint_near:
-            near = near_target_loss(enc["keypoint_weights"], batch["point_cloud"].float(),
-                                    self._point_mask(batch), target, c.keypoint_near_radius)
-            logs["loss/keypoint_near"] = near.detach()
-            loss = loss + c.keypoint_near * near
-        return loss
+        parts = keypoint_loss(enc["keypoint"], enc["keypoint_weights"], batch["point_cloud"].float(),
+                              self._point_mask(batch), target, c.keypoint_near, c.keypoint_near_radius)
+        logs["loss/keypoint"] = parts["squared"].detach()
+        logs["keypoint/error_m"] = (enc["keypoint"] - target).detach().norm(dim=-1).mean()
+        if "near" in parts:
+            logs["loss/keypoint_near"] = parts["near"].detach()
+        return parts["loss"]
 
     # --- inference -----------------------------------------------------------------------------------------
     def _predict_chunk(self, obs: Batch, generator: torch.Generator | None,
