@@ -8,6 +8,11 @@ step counts only until the first grasp (carried, the object stays at the gripper
 A failure whose object sits far from the demos' range is a base that stopped off its mark; one inside it is
 the arm's (or the grasp's) fault.
 
+An evaluation of a keypoint policy (``keypoint_target``: its episodes record ``keypoints``, one per re-plan)
+also gets the keypoint's error in the closed loop, against the object replayed at each re-plan, by the
+object's distance from the base before the grasp and while held: does it find the cube where the policy
+drives, or only on the demos' frames (``oracle.py score``)?
+
   python benchmarks/base_stop.py --eval RUN/eval/pick_seed1.json --demos DEMOS
 """
 
@@ -49,6 +54,41 @@ def replay(env, record: dict) -> tuple[float, np.ndarray]:
     if where is None:
         raise ValueError(f"env seed {record['env_seed']}: the episode recorded no actions")
     return best, where
+
+
+def keypoint_trace(env, record: dict) -> np.ndarray:
+    """(R, 3) per re-plan of a replayed episode: the recorded keypoint's xyz error (m), the object's distance
+    from the base (m) and whether it was grasped then."""
+    obs, _ = env.reset(seed=record["env_seed"])
+    seen = [(np.asarray(obs["extra"][KEY]).reshape(-1)[:3].copy(), False)]
+    for action in record["actions"]:
+        obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float32))
+        seen.append((np.asarray(obs["extra"][KEY]).reshape(-1)[:3].copy(),
+                     bool(np.asarray(info["is_grasped"]).reshape(-1)[0])))
+    steps, kps = record["replan_steps"], np.asarray(record["keypoints"], np.float64)
+    if len(steps) != len(kps):
+        raise ValueError(f"env seed {record['env_seed']}: {len(kps)} keypoints for {len(steps)} re-plans")
+    true = np.stack([seen[t][0] for t in steps])
+    return np.stack([np.linalg.norm(kps - true, axis=1), np.linalg.norm(true, axis=1),
+                     [seen[t][1] for t in steps]], 1)
+
+
+def print_keypoint_table(traces: list[tuple[str | None, np.ndarray]]) -> None:
+    """The closed-loop keypoint error (median cm; re-plans) by the object's distance before the grasp and
+    while held, for the successful and the failed episodes."""
+    bands = (("0-1 m", 0.0, 1.0), ("1-1.6 m", 1.0, 1.6), ("> 1.6 m", 1.6, 99.0))
+    print("\n| episodes | " + " | ".join(f"keypoint error before the grasp, {b}: median cm (re-plans)"
+                                         for b, _, _ in bands) + " | while held |")
+    print("|---|" + "---|" * (len(bands) + 1))
+    for ok, name in ((True, "successes"), (False, "failures")):
+        rows = [t for f, t in traces if (f is None) == ok]
+        if not rows:
+            continue
+        t = np.concatenate(rows)
+        cells = [t[(t[:, 2] == 0) & (t[:, 1] >= lo) & (t[:, 1] < hi), 0] for _, lo, hi in bands]
+        cells.append(t[t[:, 2] == 1, 0])
+        print(f"| {name} ({len(rows)}) | " + " | ".join(
+            f"{100 * np.median(c):.1f} ({len(c)})" if len(c) else "–" for c in cells) + " |")
 
 
 def episodes(eval_json: Path) -> tuple[str, list[dict]]:
@@ -97,8 +137,11 @@ def main(argv: list[str] | None = None) -> int:
     for e in tqdm(eps, desc="replay", unit="episode"):
         best, xyz = replay(env, e)
         rows.append((e["env_seed"], e.get("failure"), e["outcome"]["closest_tcp_obj_dist"], best, xyz))
+    traces = [(e.get("failure"), keypoint_trace(env, e)) for e in eps if e.get("keypoints")]
     env.close()
     print_table(rows, demo)
+    if traces:
+        print_keypoint_table(traces)
     return 0
 
 

@@ -159,8 +159,9 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
                 stop_at_success: bool = False, stationary_head: bool = False,
                 first_env_seed: int | None = None) -> dict:
     """Roll one episode (``max_steps`` None: the env's length); returns its record (success once / at end, the
-    first success step, executed actions, per-step scale weights of the chunk each action came from, and its
-    ``outcome`` and ``failure`` label from every step's info: :func:`episode_outcome`)."""
+    first success step, executed actions, per-step scale weights of the chunk each action came from, a
+    keypoint policy's keypoint at each re-plan, and its ``outcome`` and ``failure`` label from every step's
+    info: :func:`episode_outcome`)."""
     cfg, spec = policy.config, policy.config.batch_spec()
     max_steps = max_steps or env.max_episode_steps
     s = env_seed(seed, episode, first_env_seed)
@@ -169,7 +170,7 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     history = ActionHistory(cfg.history, cfg.action_dim)
     gen = torch.Generator(policy.device).manual_seed(s)
     queue: list[np.ndarray] = []
-    actions, weights, replans, frames = [], [], [], []
+    actions, weights, replans, frames, keypoints = [], [], [], [], []
     head = list(env.cameras).index("fetch_head") if "fetch_head" in env.cameras else 0
     success = bool(info.get("success", False))
     first = 0 if success else None
@@ -187,6 +188,8 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
                 chunk = policy.predict_action_chunk(batch, generator=gen)[0].cpu().numpy()
                 queue, w_chunk = list(chunk[:execute]), getattr(policy, "last_scale_weights", None)
                 replans.append(step)
+                if getattr(policy, "last_keypoint", None) is not None:
+                    keypoints.append(_round(policy.last_keypoint[0].float().cpu()))
             action = queue.pop(0)
         if stationary_head:
             action = hold_head(action, policy.layout)
@@ -209,6 +212,8 @@ def run_episode(policy, env, seed: int, episode: int, *, execute: int, max_steps
     record["failure"], record["outcome"] = outcome.pop("failure"), outcome
     if weights:
         record["scale_weights"] = weights
+    if keypoints:
+        record["keypoints"] = keypoints  # base-frame metres, one per entry of replan_steps
     if video_dir is not None and frames:
         record["video"] = str(write_video(frames, Path(video_dir) / f"{task}_s{seed}_e{episode:04d}.mp4"))
     return record

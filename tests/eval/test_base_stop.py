@@ -24,6 +24,31 @@ def test_the_expert_grasps_where_it_plans_to_stop_and_a_prefix_that_still_drives
         base_stop.replay(env, {"env_seed": 3, "actions": []})
 
 
+@pytest.mark.sim
+def test_the_closed_loop_keypoint_error_is_against_the_object_at_each_replan(env):
+    actions = expert_actions(env, 3)
+    steps = list(range(0, len(actions), 4))
+    read = lambda obs: np.asarray(obs["extra"][base_stop.KEY]).reshape(-1)[:3]
+    true = [read(env.reset(seed=3)[0])] + [read(env.step(np.asarray(a, np.float32))[0]) for a in actions]
+    kps = [true[0]] + [true[t] + [0.0, 0.05, 0.0] for t in steps[1:]]  # right at the reset, then 5 cm off
+    trace = base_stop.keypoint_trace(env, {"env_seed": 3, "actions": actions, "replan_steps": steps,
+                                           "keypoints": [k.tolist() for k in kps]})
+    np.testing.assert_allclose(trace[1:, 0], 0.05, atol=1e-5)
+    assert trace[0, 0] < 1e-5 and trace[0, 1] > 0.8 and trace[0, 2] == 0 and trace[-1, 2] == 1
+    with pytest.raises(ValueError, match="2 keypoints for"):
+        base_stop.keypoint_trace(env, {"env_seed": 3, "actions": actions, "replan_steps": steps,
+                                       "keypoints": [k.tolist() for k in kps[:2]]})
+
+
+def test_the_keypoint_table_splits_by_distance_before_the_grasp_and_while_held(capsys):
+    near_held = np.array([[0.02, 0.7, 0], [0.04, 0.7, 0], [0.10, 0.6, 1]])
+    far = np.array([[0.08, 1.2, 0], [0.20, 2.0, 0]])
+    base_stop.print_keypoint_table([(None, near_held), ("never_near", far)])
+    out = capsys.readouterr().out
+    assert "| successes (1) | 3.0 (2) | – | – | 10.0 (1) |" in out
+    assert "| failures (1) | – | 8.0 (1) | 20.0 (1) | – |" in out
+
+
 def _demo(path, grasped_from: int | None):
     n = 6
     obj = np.zeros((n, 7), np.float32)

@@ -83,6 +83,24 @@ def test_receding_horizon_replans_and_feeds_executed_history(forward_policy):
     assert not seen[0][1].any()
 
 
+def test_a_keypoint_policys_keypoint_is_recorded_at_each_replan_and_others_record_none(forward_policy):
+    res = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, execute=3, max_steps=8,
+                   make_env=train_fakes.make_env)
+    assert "keypoints" not in res["episodes"][0]
+    chunk, calls = forward_policy.predict_action_chunk, []
+
+    def with_keypoint(obs, generator=None):
+        calls.append(len(calls))
+        forward_policy.last_keypoint = torch.tensor([[0.5, 0.1 * len(calls), 0.7]])
+        return chunk(obs, generator)
+
+    forward_policy.predict_action_chunk = with_keypoint
+    ep = evaluate(forward_policy, "fake_never", seeds=(0,), episodes=1, execute=3, max_steps=8,
+                  make_env=train_fakes.make_env)["episodes"][0]
+    assert ep["replan_steps"] == [0, 3, 6]
+    np.testing.assert_allclose(ep["keypoints"], [[0.5, 0.1, 0.7], [0.5, 0.2, 0.7], [0.5, 0.3, 0.7]])
+
+
 def test_bad_options_are_rejected(forward_policy):
     for kw, msg in [({"execute": 9}, "must be in"), ({"temporal_ensemble": True}, "no select_action")]:
         with pytest.raises(ValueError, match=msg):

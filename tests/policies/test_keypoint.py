@@ -122,6 +122,15 @@ def test_the_head_reads_the_keypoint_as_a_token_and_in_its_global_vector():
     assert torch.isfinite(p.predict_action_chunk(batch(with_targets=False))).all()
 
 
+def test_a_predicted_chunk_leaves_its_keypoint_for_evaluation_to_record():
+    p, plain = policy().eval(), make_policy("incom", "tiny", **MICRO).eval()
+    b = batch(with_targets=False)
+    p.predict_action_chunk(b)
+    assert torch.allclose(p.last_keypoint, p.keypoint_position(p.prepare_batch(b)))
+    plain.predict_action_chunk(b)
+    assert plain.last_keypoint is None
+
+
 def test_training_needs_the_target_and_inference_does_not():
     p = policy()
     b = batch()

@@ -245,6 +245,7 @@ class InComPolicy(Policy):
         self.register_buffer("keypoint_centre", torch.zeros(3) if c.keypoint_target else None)
         self.register_buffer("keypoint_centred", torch.tensor(False) if c.keypoint_target else None)
         self.last_scale_weights: torch.Tensor | None = None
+        self.last_keypoint: torch.Tensor | None = None  # the newest chunk's keypoint: evaluation records it
 
     # --- inputs --------------------------------------------------------------------------------------
     def _normalized(self, batch: Batch) -> dict:
@@ -436,6 +437,7 @@ class InComPolicy(Policy):
                        noise: torch.Tensor | None = None) -> torch.Tensor:
         enc = self.encode(obs, self._normalized(obs), with_losses=False)
         self.last_scale_weights = enc["w"].detach()
+        self.last_keypoint = enc["keypoint"].detach() if "keypoint" in enc else None
         actions = self.head.sample(enc["cond"], enc["cond_mask"], generator=generator, noise=noise,
                                    glob=enc["glob"])
         return self.normalizer.unnormalize_action(actions.clamp(-1, 1))
