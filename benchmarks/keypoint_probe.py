@@ -23,7 +23,7 @@ from tqdm import tqdm
 from incom.batch import TARGET_PREFIX
 from incom.config import parse_overrides, replace
 from incom.data import make_dataset
-from incom.model.keypoint import PointKeypoint, keypoint_loss
+from incom.model.keypoint import PointKeypoint, keypoint_loss, planar_jitter
 from incom.policies import policy_class
 
 FIELDS = ("point_cloud", "point_rgb", "point_mask")
@@ -40,9 +40,9 @@ def load_frames(ds, index: list[int], key: str) -> dict[str, torch.Tensor]:
 
 def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: int,
           context: bool = False, fourier: int = 0, stages: int = 1, near: float = 0.0,
-          radius: float = 0.04) -> PointKeypoint:
+          radius: float = 0.04, jitter: tuple[float, float] = (0.0, 0.0)) -> PointKeypoint:
     """The keypoint's loss as InCoM computes it (``keypoint_loss``: squared error in 10 cm units, + ``near`` x
-    the near-target term at ``radius``) on random batches."""
+    the near-target term at ``radius``; ``jitter``: keypoint_jitter's planar moves) on random batches."""
     torch.manual_seed(seed)
     kp = PointKeypoint(context=context, fourier=fourier, stages=stages)
     opt = torch.optim.Adam(kp.parameters(), lr=lr)
@@ -51,7 +51,9 @@ def train(frames: dict, key: str, steps: int, batch_size: int, lr: float, seed: 
     for step in bar:
         i = torch.randint(n, (batch_size,))
         xyz, mask, target = frames["point_cloud"][i].float(), frames["point_mask"][i], frames[key][i, :3]
-        pos, weights = kp.stage_weights(xyz, frames["point_rgb"][i].float(), mask)
+        moved, back = planar_jitter(xyz, *jitter)
+        pos, weights = kp.stage_weights(moved, frames["point_rgb"][i].float(), mask)
+        pos = back(pos)
         loss = keypoint_loss(pos, weights, xyz, mask, target, near, radius)["loss"]
         opt.zero_grad()
         loss.backward()
@@ -70,7 +72,8 @@ def parse_variant(text: str) -> list[str]:
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True)
-    p.add_argument("--heldout", required=True)
+    p.add_argument("--heldout", required=True, nargs="+", help="demo folders, each scored on its own "
+                   "(e.g. the expert's held-out demos and rollout_demos.py's closed-loop frames)")
     p.add_argument("--key", required=True, help="privileged obs/extra key, e.g. obj_pose_wrt_base")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="the tiny preset's point path, as incom train --set")
@@ -84,6 +87,8 @@ def main() -> int:
                         "keypoint_fourier (an int) [: keypoint_stages, default 1 [: keypoint_near weight, "
                         "default 0]], e.g. off:0 on:8 on:8:2 on:8:2:1")
     p.add_argument("--radius", type=float, default=0.04, help="keypoint_near_radius (m)")
+    p.add_argument("--jitter", nargs="+", default=["0,0"], metavar="SHIFT,TURN",
+                   help="keypoint_jitter values (metres, radians), each trained with every variant")
     a = p.parse_args()
     config = replace(policy_class("incom").preset_config("tiny"),
                      **{**parse_overrides(a.set), "keypoint_target": a.key})
@@ -91,26 +96,43 @@ def main() -> int:
     ds = make_dataset([a.data], config)
     index = [i for i in range(len(ds)) if ds.index.locate(i)[1] % a.stride == 0]
     frames = load_frames(ds, index, key)
-    held = make_dataset([a.heldout], config)
-    xyz, _, grasped = object_xy(held, a.key)
-    scored = oracle.scored_frames(held, a.key, grasped, a.stride)
-    for variant in a.variants:
+    helds = [held_out(folder, config, a.key, a.stride) for folder in a.heldout]
+    for variant, jitter in ((v, j) for v in a.variants for j in a.jitter):
         context, fourier, stages, near = parse_variant(variant)
         kp = train(frames, key, a.steps, a.batch_size, a.lr, a.seed, context == "on", int(fourier),
-                   int(stages), float(near), a.radius)
+                   int(stages), float(near), a.radius, parse_jitter(jitter))
 
         def read(b, kp=kp):
             return kp(b["point_cloud"].float(), b["point_rgb"].float(), b["point_mask"])
 
-        pred, rows, qpos = oracle.read_frames(read, held, scored)
         print(f"\nkeypoint_context={context} keypoint_fourier={fourier} keypoint_stages={stages} "
-              f"keypoint_near={near} (radius {a.radius}): trained on "
+              f"keypoint_near={near} (radius {a.radius}) keypoint_jitter={jitter}: trained on "
               f"{len(index)} frames of {a.data} ({a.steps} x {a.batch_size}, lr {a.lr}, seed {a.seed}; "
               f"--set {' '.join(a.set) or '(preset)'})")
-        oracle.print_scores(f"PointKeypoint on {a.heldout}", a.key, xyz, pred, rows, qpos,
-                            f"keypoint ({a.key}, context {context}, fourier {fourier}, stages {stages}, "
-                            f"near {near})")
+        for folder, (held, xyz, scored) in zip(a.heldout, helds):
+            pred, rows, qpos = oracle.read_frames(read, held, scored)
+            oracle.print_scores(f"PointKeypoint on {folder}", a.key, xyz, pred, rows, qpos,
+                                f"keypoint ({a.key}, context {context}, fourier {fourier}, stages {stages}, "
+                                f"near {near}, jitter {jitter})")
     return 0
+
+
+def held_out(folder: str, config, key: str, stride: int):
+    """(dataset, the object's positions, the frames scored) of one held-out folder."""
+    held = make_dataset([folder], config)
+    xyz, _, grasped = object_xy(held, key)
+    return held, xyz, oracle.scored_frames(held, key, grasped, stride)
+
+
+def parse_jitter(text: str) -> tuple[float, float]:
+    """SHIFT,TURN -> (metres, radians), both >= 0."""
+    try:
+        shift, turn = (float(v) for v in text.split(","))
+    except ValueError:
+        raise SystemExit(f"--jitter takes SHIFT,TURN (two numbers), got {text!r}") from None
+    if not (0 <= shift < float("inf") and 0 <= turn < float("inf")):
+        raise SystemExit(f"--jitter {text}: both values must be finite and >= 0")
+    return shift, turn
 
 
 if __name__ == "__main__":

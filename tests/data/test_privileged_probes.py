@@ -352,6 +352,13 @@ def test_keypoint_probe_learns_a_point_of_its_own_colour():
     with torch.no_grad():
         err = (kp(xyz, rgb, frames["point_mask"]) - frames["target/x"]).norm(dim=-1)
     assert err.median() < 0.05  # the clouds spread over 2 m
+    moved = probe.train(frames, "target/x", steps=300, batch_size=16, lr=1e-2, seed=0, jitter=(0.3, 0.5))
+    with torch.no_grad():  # the red point is found wherever the cloud stands
+        assert (moved(xyz, rgb, frames["point_mask"]) - frames["target/x"]).norm(dim=-1).median() < 0.05
+    assert probe.parse_jitter("0.1,0.2") == (0.1, 0.2)
+    for bad in ("0.1", "a,b", "-1,0"):
+        with pytest.raises(SystemExit, match="--jitter"):
+            probe.parse_jitter(bad)
 
 
 def test_zero_history_makes_the_oracle_mlp_blind_to_its_own_past_actions(monkeypatch):

@@ -248,3 +248,40 @@ def test_forward_adds_the_near_target_term_and_it_raises_the_points_near_the_tar
     after = near_target_loss(p._keypoint_and_weights(prepared)[1], prepared["point_cloud"],
                              prepared["point_mask"], b[TARGET], 0.04)
     assert after < near
+
+
+def test_planar_jitter_moves_each_frame_rigidly_within_bounds_and_maps_a_keypoint_back():
+    from incom.model.keypoint import planar_jitter
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(8, 20, 3, generator=g) * 2
+    moved, back = planar_jitter(xyz, 0.1, 0.3, generator=g)
+    torch.testing.assert_close(torch.cdist(moved, moved), torch.cdist(xyz, xyz), atol=1e-5, rtol=0)
+    torch.testing.assert_close(moved[..., 2], xyz[..., 2])
+    assert not torch.allclose(moved, xyz)
+    turn = torch.atan2(*(moved[:, 1, :2] - moved[:, 0, :2]).T.flip(0)) - torch.atan2(
+        *(xyz[:, 1, :2] - xyz[:, 0, :2]).T.flip(0))
+    assert (torch.remainder(turn + torch.pi, 2 * torch.pi) - torch.pi).abs().max() <= 0.3 + 1e-5
+    w = torch.rand(8, 20, generator=g).softmax(-1)
+    torch.testing.assert_close(back((w[..., None] * moved).sum(1)), (w[..., None] * xyz).sum(1), atol=1e-5,
+                               rtol=0)
+    still, _ = planar_jitter(xyz, 0.0, 0.0)
+    torch.testing.assert_close(still, xyz)
+
+
+def test_a_jittered_keypoint_trains_on_moved_points_and_infers_on_the_true_ones():
+    p = policy(keypoint_jitter=(0.2, 0.5))
+    b = batch()
+    prepared = p.prepare_batch(b, train=True)
+    xyz = prepared["point_cloud"].float()
+    kp, weights = p._keypoint_and_weights(prepared)
+    torch.testing.assert_close(kp, (weights[-1][..., None] * xyz).sum(1), atol=1e-5, rtol=0)  # moved back
+    p.eval()
+    still = p._keypoint_and_weights(prepared)
+    assert not torch.allclose(weights[-1], still[1][-1])  # training scored moved points
+    torch.testing.assert_close(p._keypoint_and_weights(prepared)[0], still[0])  # inference: no jitter
+    p.train()
+    loss, logs = p(b)
+    assert torch.isfinite(loss) and "loss/keypoint" in logs
+    for bad in ((0.1,), (-0.1, 0.0)):
+        with pytest.raises(ValueError, match="keypoint_jitter"):
+            policy(keypoint_jitter=bad)

@@ -72,6 +72,21 @@ class PointKeypoint(nn.Module):
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
+def planar_jitter(xyz: torch.Tensor, shift: float, turn: float, generator: torch.Generator | None = None):
+    """(B, N, 3) points, each frame turned about z by up to ``turn`` rad and shifted in xy by up to ``shift``
+    m (uniform), and the map taking a (B, 3) keypoint of the moved points back to the points' frame."""
+    B = xyz.shape[0]
+    ang = (torch.rand(B, generator=generator, device=xyz.device) * 2 - 1) * turn
+    off = (torch.rand(B, 2, generator=generator, device=xyz.device) * 2 - 1) * shift
+    c, s = ang.cos(), ang.sin()
+    rot = torch.stack((torch.stack((c, -s), -1), torch.stack((s, c), -1)), -2)  # (B, 2, 2)
+    moved = torch.cat((xyz[..., :2] @ rot.transpose(1, 2) + off[:, None], xyz[..., 2:]), -1)
+
+    def back(keypoint: torch.Tensor) -> torch.Tensor:
+        return torch.cat((((keypoint[:, :2] - off)[:, None] @ rot)[:, 0], keypoint[:, 2:]), -1)
+    return moved, back
+
+
 def _softmax(scores: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """Point weights: the softmax of their scores; masked points weigh nothing."""
     return scores.masked_fill(~mask, float("-inf")).softmax(-1)

@@ -20,7 +20,7 @@ from incom.model.dcfm import DCFMDecoder
 from incom.model.dense_head import DenseHead
 from incom.model.flow import PREDICTIONS, TIMES, FlowHead
 from incom.model.idppm import IDPPM, kinematic_activity, kinematic_target, scale_loss
-from incom.model.keypoint import UNIT, PointKeypoint, keypoint_loss
+from incom.model.keypoint import UNIT, PointKeypoint, keypoint_loss, planar_jitter
 from incom.model.point_plan import PointPlanner, batch_plan
 from incom.model.points import TOKEN_SELECTS, SparsePointEncoder
 from incom.model.posenc import PositionEncoder
@@ -137,6 +137,10 @@ class InComConfig(PolicyConfig):
     # a far cube on the probe, and the closed loop then drops it and does not hold still).
     keypoint_near: float = ranged(0.0, lo=0)
     keypoint_near_radius: float = ranged(0.04, lo=0, lo_open=True)
+    # Training only: (metres, radians) the keypoint reads each frame's cloud moved by a random planar shift
+    # and turn about the base's z up to these, its estimate moved back; (0, 0) = off. Against a place prior:
+    # in the closed loop the base stands where no demo stood (pick.md section 10).
+    keypoint_jitter: tuple[float, ...] = ranged((0.0, 0.0), lo=0)
     # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
     # and steps it learns pick's cube far slower than the policy its actions (keypoint_probe.py).
     keypoint_lr_scale: float = ranged(1.0, lo=0, lo_open=True)
@@ -153,6 +157,9 @@ class InComConfig(PolicyConfig):
         if self.points.near_levels and max(anchor) >= self.proprio_dim:
             raise ValueError(f"InComConfig.points.anchor_dims {anchor} lie outside the proprio's "
                              f"{self.proprio_dim} entries")
+        if len(self.keypoint_jitter) != 2:
+            raise ValueError("InComConfig.keypoint_jitter must be (shift metres, turn radians), got "
+                             f"{self.keypoint_jitter}")
         if self.proprio_dims is not None:
             bad = [i for i in self.proprio_dims if not 0 <= i < self.proprio_dim]
             if bad or not self.proprio_dims or len(set(self.proprio_dims)) != len(self.proprio_dims):
@@ -306,7 +313,12 @@ class InComPolicy(Policy):
         if self.keypoint is None:
             raise ValueError("this InCoM has no keypoint: its config sets no keypoint_target")
         rgb = batch["point_rgb"].float() if self.keypoint.use_rgb else None
-        return self.keypoint.stage_weights(batch["point_cloud"].float(), rgb, self._point_mask(batch))
+        xyz, mask = batch["point_cloud"].float(), self._point_mask(batch)
+        if not (self.training and any(self.config.keypoint_jitter)):
+            return self.keypoint.stage_weights(xyz, rgb, mask)
+        moved, back = planar_jitter(xyz, *self.config.keypoint_jitter)
+        keypoint, weights = self.keypoint.stage_weights(moved, rgb, mask)
+        return back(keypoint), weights
 
     def _point_mask(self, batch: Batch) -> torch.Tensor:
         mask = batch.get("point_mask")
