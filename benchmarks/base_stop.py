@@ -13,7 +13,7 @@ also gets the keypoint's error in the closed loop, against the object replayed a
 object's distance from the base before the grasp and while held: does it find the cube where the policy
 drives, or only on the demos' frames (``oracle.py score``)?
 
-  python benchmarks/base_stop.py --eval RUN/eval/pick_seed1.json --demos DEMOS
+  python benchmarks/base_stop.py --eval RUN/eval/pick_seed1.json [RUN2/eval/pick_seed1.json ...] --demos DEMOS
 """
 
 from __future__ import annotations
@@ -120,12 +120,16 @@ def print_table(rows: list[tuple], demo: np.ndarray | None) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--eval", required=True, type=Path, help="an incom eval JSON (its episodes' actions)")
+    p.add_argument("--eval", required=True, type=Path, nargs="+",
+                   help="incom eval JSONs of one task (their episodes' actions), summarised together")
     p.add_argument("--demos", type=Path, help="a demo folder: the expert's base-frame object places beside")
     args = p.parse_args(argv)
     from incom.envs import make_raw
 
-    task, eps = episodes(args.eval)
+    parts = [episodes(path) for path in args.eval]
+    task, eps = parts[0][0], [e for _, some in parts for e in some]
+    if any(t != task for t, _ in parts):
+        raise SystemExit(f"--eval: the JSONs are of different tasks ({sorted({t for t, _ in parts})})")
     demo = None
     if args.demos is not None:
         files = sorted(args.demos.glob("*.h5"))

@@ -81,3 +81,22 @@ def test_the_summary_measures_successes_and_failures_from_the_demos_mean_place(c
     path.write_text(json.dumps({"task": "pick", "episodes": [{"env_seed": 1, "actions": []}]}))
     with pytest.raises(ValueError, match="no episode with recorded actions"):
         base_stop.episodes(path)
+
+
+def test_several_evaluations_are_summarised_together_and_must_be_of_one_task(tmp_path, monkeypatch, capsys):
+    import incom.envs
+    ep = {"env_seed": 1, "actions": [[0.0]], "failure": None, "outcome": {"closest_tcp_obj_dist": 0.01}}
+    paths = [tmp_path / "a.json", tmp_path / "b.json"]
+    for path in paths:
+        path.write_text(json.dumps({"task": "pick", "episodes": [ep]}))
+
+    class Closed:
+        def close(self):
+            pass
+    monkeypatch.setattr(incom.envs, "make_raw", lambda task, render: Closed())
+    monkeypatch.setattr(base_stop, "replay", lambda env, e: (0.01, np.array([0.62, 0.0, 0.65])))
+    assert base_stop.main(["--eval", *map(str, paths)]) == 0
+    assert capsys.readouterr().out.count("| 1 | success |") == 2
+    paths[1].write_text(json.dumps({"task": "close", "episodes": [ep]}))
+    with pytest.raises(SystemExit, match="different tasks"):
+        base_stop.main(["--eval", *map(str, paths)])
