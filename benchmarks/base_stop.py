@@ -27,6 +27,7 @@ import numpy as np
 from tqdm import tqdm
 
 KEY = "obj_pose_wrt_base"
+FAR_OFF = 0.2  # m: a keypoint this far off has left the object (the distractor or the gripper, pick.md 10)
 
 
 def grasp_place(path: Path) -> np.ndarray:
@@ -78,8 +79,9 @@ def print_keypoint_table(traces: list[tuple[str | None, np.ndarray]]) -> None:
     while held, for the successful and the failed episodes."""
     bands = (("0-1 m", 0.0, 1.0), ("1-1.6 m", 1.0, 1.6), ("> 1.6 m", 1.6, 99.0))
     print("\n| episodes | " + " | ".join(f"keypoint error before the grasp, {b}: median cm (re-plans)"
-                                         for b, _, _ in bands) + " | while held |")
-    print("|---|" + "---|" * (len(bands) + 1))
+                                         for b, _, _ in bands) + f" | while held | before the grasp, > "
+                                                                 f"{100 * FAR_OFF:.0f} cm off |")
+    print("|---|" + "---|" * (len(bands) + 2))
     for ok, name in ((True, "successes"), (False, "failures")):
         rows = [t for f, t in traces if (f is None) == ok]
         if not rows:
@@ -87,8 +89,10 @@ def print_keypoint_table(traces: list[tuple[str | None, np.ndarray]]) -> None:
         t = np.concatenate(rows)
         cells = [t[(t[:, 2] == 0) & (t[:, 1] >= lo) & (t[:, 1] < hi), 0] for _, lo, hi in bands]
         cells.append(t[t[:, 2] == 1, 0])
+        before = t[t[:, 2] == 0, 0]
+        far = f"{np.mean(before > FAR_OFF):.1%}" if len(before) else "–"
         print(f"| {name} ({len(rows)}) | " + " | ".join(
-            f"{100 * np.median(c):.1f} ({len(c)})" if len(c) else "–" for c in cells) + " |")
+            f"{100 * np.median(c):.1f} ({len(c)})" if len(c) else "–" for c in cells) + f" | {far} |")
 
 
 def episodes(eval_json: Path) -> tuple[str, list[dict]]:

@@ -45,8 +45,10 @@ def test_the_keypoint_table_splits_by_distance_before_the_grasp_and_while_held(c
     far = np.array([[0.08, 1.2, 0], [0.20, 2.0, 0]])
     base_stop.print_keypoint_table([(None, near_held), ("never_near", far)])
     out = capsys.readouterr().out
-    assert "| successes (1) | 3.0 (2) | – | – | 10.0 (1) |" in out
-    assert "| failures (1) | – | 8.0 (1) | 20.0 (1) | – |" in out
+    assert "| successes (1) | 3.0 (2) | – | – | 10.0 (1) | 0.0% |" in out
+    assert "| failures (1) | – | 8.0 (1) | 20.0 (1) | – | 0.0% |" in out
+    base_stop.print_keypoint_table([("never_near", np.array([[0.3, 1.2, 0], [0.1, 1.2, 0]]))])
+    assert "| failures (1) | – | 20.0 (2) | – | – | 50.0% |" in capsys.readouterr().out
 
 
 def _demo(path, grasped_from: int | None):
