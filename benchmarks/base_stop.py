@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 KEY = "obj_pose_wrt_base"
 FAR_OFF = 0.2  # m: a keypoint this far off has left the object (the distractor or the gripper, pick.md 10)
+NEAR = 0.1  # m: a far-off keypoint this near the distractor or the gripper is counted as on it
 
 
 def grasp_place(path: Path) -> np.ndarray:
@@ -58,30 +59,44 @@ def replay(env, record: dict) -> tuple[float, np.ndarray]:
 
 
 def keypoint_trace(env, record: dict) -> np.ndarray:
-    """(R, 3) per re-plan of a replayed episode: the recorded keypoint's xyz error (m), the object's distance
-    from the base (m) and whether it was grasped then."""
+    """(R, 5) per re-plan of a replayed episode: the recorded keypoint's xyz error (m), the object's distance
+    from the base (m), whether it was grasped then, and the keypoint's distance (m) from the distractor (xy;
+    NaN in a scene without one) and from the gripper (the tcp)."""
     obs, _ = env.reset(seed=record["env_seed"])
-    seen = [(np.asarray(obs["extra"][KEY]).reshape(-1)[:3].copy(), False)]
+    seen = [_scene(env, obs, False)]
     for action in record["actions"]:
         obs, _, _, _, info = env.step(np.asarray(action, dtype=np.float32))
-        seen.append((np.asarray(obs["extra"][KEY]).reshape(-1)[:3].copy(),
-                     bool(np.asarray(info["is_grasped"]).reshape(-1)[0])))
+        seen.append(_scene(env, obs, bool(np.asarray(info["is_grasped"]).reshape(-1)[0])))
     steps, kps = record["replan_steps"], np.asarray(record["keypoints"], np.float64)
     if len(steps) != len(kps):
         raise ValueError(f"env seed {record['env_seed']}: {len(kps)} keypoints for {len(steps)} re-plans")
-    true = np.stack([seen[t][0] for t in steps])
-    return np.stack([np.linalg.norm(kps - true, axis=1), np.linalg.norm(true, axis=1),
-                     [seen[t][1] for t in steps]], 1)
+    true, grasped, other, tcp = (np.stack([seen[t][i] for t in steps]) for i in range(4))
+    return np.stack([np.linalg.norm(kps - true, axis=1), np.linalg.norm(true, axis=1), grasped,
+                     np.linalg.norm(kps[:, :2] - other, axis=1), np.linalg.norm(kps - tcp, axis=1)], 1)
+
+
+def _scene(env, obs, grasped: bool) -> tuple:
+    """(object xyz, grasped, distractor xy, tcp xyz), base frame, of one replayed step."""
+    extra = obs["extra"]
+    obj, tcp = (np.asarray(extra[k]).reshape(-1)[:3].copy() for k in (KEY, "tcp_pose_wrt_base"))
+    distractor = getattr(env.unwrapped, "distractor", None)
+    if distractor is None:
+        return obj, grasped, np.full(2, np.nan), tcp
+    x, y, yaw = np.asarray(obs["agent"]["qpos"], np.float64).reshape(-1)[:3]  # Fetch: the base pose first
+    dx, dy = np.asarray(distractor.pose.p, np.float64).reshape(-1)[:2] - (x, y)
+    c, s = np.cos(yaw), np.sin(yaw)
+    return obj, grasped, np.array([c * dx + s * dy, -s * dx + c * dy]), tcp
 
 
 def print_keypoint_table(traces: list[tuple[str | None, np.ndarray]]) -> None:
     """The closed-loop keypoint error (median cm; re-plans) by the object's distance before the grasp and
-    while held, for the successful and the failed episodes."""
+    while held, for the successful and the failed episodes; where the far-off keypoints lie."""
     bands = (("0-1 m", 0.0, 1.0), ("1-1.6 m", 1.0, 1.6), ("> 1.6 m", 1.6, 99.0))
     print("\n| episodes | " + " | ".join(f"keypoint error before the grasp, {b}: median cm (re-plans)"
                                          for b, _, _ in bands) + f" | while held | before the grasp, > "
                                                                  f"{100 * FAR_OFF:.0f} cm off |")
     print("|---|" + "---|" * (len(bands) + 2))
+    notes = []
     for ok, name in ((True, "successes"), (False, "failures")):
         rows = [t for f, t in traces if (f is None) == ok]
         if not rows:
@@ -89,10 +104,16 @@ def print_keypoint_table(traces: list[tuple[str | None, np.ndarray]]) -> None:
         t = np.concatenate(rows)
         cells = [t[(t[:, 2] == 0) & (t[:, 1] >= lo) & (t[:, 1] < hi), 0] for _, lo, hi in bands]
         cells.append(t[t[:, 2] == 1, 0])
-        before = t[t[:, 2] == 0, 0]
-        far = f"{np.mean(before > FAR_OFF):.1%}" if len(before) else "–"
+        before = t[t[:, 2] == 0]
+        far = before[before[:, 0] > FAR_OFF]
+        share = f"{len(far) / len(before):.1%}" if len(before) else "–"
         print(f"| {name} ({len(rows)}) | " + " | ".join(
-            f"{100 * np.median(c):.1f} ({len(c)})" if len(c) else "–" for c in cells) + f" | {far} |")
+            f"{100 * np.median(c):.1f} ({len(c)})" if len(c) else "–" for c in cells) + f" | {share} |")
+        if len(far):
+            on, held = np.mean(far[:, 3] < NEAR), np.mean(far[:, 4] < NEAR)
+            notes.append(f"{name}: of the {len(far)} far-off re-plans, {on:.0%} lie within "
+                         f"{100 * NEAR:.0f} cm of the distractor, {held:.0%} of the gripper")
+    print("\n" + "\n".join(notes) if notes else "")
 
 
 def episodes(eval_json: Path) -> tuple[str, list[dict]]:

@@ -35,20 +35,26 @@ def test_the_closed_loop_keypoint_error_is_against_the_object_at_each_replan(env
                                            "keypoints": [k.tolist() for k in kps]})
     np.testing.assert_allclose(trace[1:, 0], 0.05, atol=1e-5)
     assert trace[0, 0] < 1e-5 and trace[0, 1] > 0.8 and trace[0, 2] == 0 and trace[-1, 2] == 1
+    assert trace.shape == (len(steps), 5) and (trace[:, 3] > 0.2).all()  # the distractor: 25+ cm aside
+    assert trace[-1, 4] < 0.08 < trace[0, 4]  # the gripper: at the cube once it holds it
     with pytest.raises(ValueError, match="2 keypoints for"):
         base_stop.keypoint_trace(env, {"env_seed": 3, "actions": actions, "replan_steps": steps,
                                        "keypoints": [k.tolist() for k in kps[:2]]})
 
 
 def test_the_keypoint_table_splits_by_distance_before_the_grasp_and_while_held(capsys):
-    near_held = np.array([[0.02, 0.7, 0], [0.04, 0.7, 0], [0.10, 0.6, 1]])
-    far = np.array([[0.08, 1.2, 0], [0.20, 2.0, 0]])
+    near_held = np.array([[0.02, 0.7, 0, 0.5, 0.5], [0.04, 0.7, 0, 0.5, 0.5], [0.10, 0.6, 1, 0.5, 0.0]])
+    far = np.array([[0.08, 1.2, 0, 0.5, 0.5], [0.20, 2.0, 0, 0.5, 0.5]])
     base_stop.print_keypoint_table([(None, near_held), ("never_near", far)])
     out = capsys.readouterr().out
     assert "| successes (1) | 3.0 (2) | – | – | 10.0 (1) | 0.0% |" in out
     assert "| failures (1) | – | 8.0 (1) | 20.0 (1) | – | 0.0% |" in out
-    base_stop.print_keypoint_table([("never_near", np.array([[0.3, 1.2, 0], [0.1, 1.2, 0]]))])
-    assert "| failures (1) | – | 20.0 (2) | – | – | 50.0% |" in capsys.readouterr().out
+    off = np.array([[0.3, 1.2, 0, 0.05, 0.5], [0.1, 1.2, 0, 0.5, 0.5], [0.4, 0.8, 0, 0.5, 0.02],
+                    [0.5, 0.8, 0, 0.5, 0.5]])
+    base_stop.print_keypoint_table([("never_near", off)])
+    out = capsys.readouterr().out
+    assert "| failures (1) | 45.0 (2) | 20.0 (2) | – | – | 75.0% |" in out
+    assert "of the 3 far-off re-plans, 33% lie within 10 cm of the distractor, 33% of the gripper" in out
 
 
 def _demo(path, grasped_from: int | None):
