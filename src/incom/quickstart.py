@@ -28,7 +28,7 @@ DEMOS = {"pick": 50}
 # the cloud; the two-stage keypoint, supervised by the cube's privileged position in training; the dense head.
 TASK_SETS = {"pick": ("decoder=dense", "points.min_z=0.05", "points.sampler=fps",
                       "keypoint_target=obj_pose_wrt_base", "keypoint_context=true", "keypoint_fourier=8",
-                      "keypoint_lr_scale=10", "keypoint_stages=2")}
+                      "keypoint_lr_scale=10", "keypoint_stages=2", "keypoint_jitter=0.1,0.2")}
 
 
 def cli(argv: list[str]) -> int:
