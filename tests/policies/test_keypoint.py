@@ -285,3 +285,26 @@ def test_a_jittered_keypoint_trains_on_moved_points_and_infers_on_the_true_ones(
     for bad in ((0.1,), (-0.1, 0.0)):
         with pytest.raises(ValueError, match="keypoint_jitter"):
             policy(keypoint_jitter=bad)
+
+
+def test_keypoint_noise_moves_only_the_heads_copy_in_training():
+    b = batch()
+    p = policy(keypoint_noise=(0.0, 1.0))  # every frame swapped for a point of its cloud
+    prepared = p.prepare_batch(b, train=True)
+    kp = p.keypoint_position(prepared).detach()
+    fed = p._head_keypoint(kp, prepared)
+    xyz = prepared["point_cloud"].float()
+    assert torch.cdist(fed[:, None], xyz)[:, 0].min(-1).values.max() < 1e-6  # each one a point of its cloud
+    assert not torch.allclose(fed, kp)
+    torch.manual_seed(1)
+    many = {"point_cloud": xyz.repeat(500, 1, 1), "point_mask": p._point_mask(prepared).repeat(500, 1)}
+    moved = policy(keypoint_noise=(0.05, 0.0))._head_keypoint(kp.repeat(500, 1), many)
+    assert abs((moved - kp.repeat(500, 1)).std().item() - 0.05) < 0.005
+    p.eval()
+    torch.testing.assert_close(p._head_keypoint(kp, prepared), kp)  # inference reads the keypoint as is
+    p.train()
+    loss, logs = p(b)
+    assert torch.isfinite(loss) and "loss/keypoint" in logs
+    for bad in ((0.1,), (0.1, 1.5), (-0.1, 0.0)):
+        with pytest.raises(ValueError, match="keypoint_noise"):
+            policy(keypoint_noise=bad)

@@ -141,6 +141,10 @@ class InComConfig(PolicyConfig):
     # and turn about the base's z up to these, its estimate moved back; (0, 0) = off. Against a place prior:
     # in the closed loop the base stands where no demo stood (pick.md section 10).
     keypoint_jitter: tuple[float, ...] = ranged((0.0, 0.0), lo=0)
+    # Training only: (metres, share) the head's copy of the keypoint is moved by Gaussian noise of this
+    # sigma per axis and, in this share of frames, replaced by a random point of the cloud; (0, 0) = off.
+    # The head trains on keypoints nearer than the closed loop's, whose far-off reads land on other objects.
+    keypoint_noise: tuple[float, ...] = ranged((0.0, 0.0), lo=0)
     # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
     # and steps it learns pick's cube far slower than the policy its actions (keypoint_probe.py).
     keypoint_lr_scale: float = ranged(1.0, lo=0, lo_open=True)
@@ -160,6 +164,9 @@ class InComConfig(PolicyConfig):
         if len(self.keypoint_jitter) != 2:
             raise ValueError("InComConfig.keypoint_jitter must be (shift metres, turn radians), got "
                              f"{self.keypoint_jitter}")
+        if len(self.keypoint_noise) != 2 or self.keypoint_noise[1] > 1:
+            raise ValueError("InComConfig.keypoint_noise must be (sigma metres, share in [0, 1]), got "
+                             f"{self.keypoint_noise}")
         if self.proprio_dims is not None:
             bad = [i for i in self.proprio_dims if not 0 <= i < self.proprio_dim]
             if bad or not self.proprio_dims or len(set(self.proprio_dims)) != len(self.proprio_dims):
@@ -339,12 +346,23 @@ class InComPolicy(Policy):
         """``enc`` with the keypoint and its token appended to c (and added to the global vector); the head's
         copy is detached, so only the keypoint loss trains it."""
         kp, weights = self._keypoint_and_weights(batch)
-        fed = self.keypoint_in((kp.detach() - self.keypoint_centre) / UNIT)
+        fed = self.keypoint_in((self._head_keypoint(kp.detach(), batch) - self.keypoint_centre) / UNIT)
         cond = torch.cat((enc["cond"], fed[:, None]), 1)
         cond_mask = torch.cat((enc["cond_mask"], enc["cond_mask"][:, :1].new_ones(len(kp), 1)), 1)
         glob = None if enc["glob"] is None else enc["glob"] + fed
         return {**enc, "cond": cond, "cond_mask": cond_mask, "glob": glob, "keypoint": kp,
                 "keypoint_weights": weights}
+
+    def _head_keypoint(self, kp: torch.Tensor, batch: Batch) -> torch.Tensor:
+        """The keypoint the head reads: in training with ``keypoint_noise``, moved and partly swapped."""
+        sigma, share = self.config.keypoint_noise
+        if not (self.training and (sigma or share)):
+            return kp
+        xyz, mask = batch["point_cloud"].float(), self._point_mask(batch)
+        pick = torch.multinomial(mask.float() + 1e-9, 1)[:, 0]  # a valid point of each cloud
+        swapped = torch.rand(len(kp), device=kp.device) < share
+        kp = torch.where(swapped[:, None], xyz[torch.arange(len(kp)), pick], kp)
+        return kp + sigma * torch.randn_like(kp)
 
     def _keypoint_target(self, batch: Batch) -> torch.Tensor:
         """(B, 3) the batch's privileged position; the first training batch also sets the keypoint centre."""
