@@ -42,6 +42,12 @@ readout:
   python benchmarks/oracle.py --key goal_pos_wrt_base --aux 1 --relay AUX_RUN eval --run ORACLE_RUN ...
   python benchmarks/oracle.py --key obj_pos_wrt_base --relay KEYPOINT_RUN eval --run ORACLE_RUN ...
 
+``--given-keypoint`` (before ``eval``, with ``--key obj_pos_wrt_base``) evaluates an InCoM keypoint run with
+the object's true xyz in place of its keypoint: what its head picks with a perfect keypoint (the relay's
+converse: is the keypoint or the head the limit?):
+
+  python benchmarks/oracle.py --key obj_pos_wrt_base --given-keypoint eval --run KEYPOINT_RUN --task pick ...
+
 The ``--aux-feed W --aux-points`` keypoint ships as ``InComConfig.keypoint_target`` (``incom train --set
 keypoint_target=KEY``, the same PointKeypoint); ``score --reader keypoint`` scores such a run's keypoint:
 
@@ -305,6 +311,43 @@ class Relay:
                                                 generator=generator)
 
 
+class GivenKeypoint:
+    """An InCoM keypoint run whose head reads the true xyz (the env's proprio's last entries, which the run
+    itself never sees) in place of its own keypoint (evaluation)."""
+
+    def __init__(self, policy):
+        if not (isinstance(policy, InComPolicy) and policy.config.keypoint_target):
+            raise SystemExit(f"--given-keypoint: {policy.name!r} is not an incom run with a keypoint_target")
+        self.policy, self.config = policy, policy.config
+
+    def __getattr__(self, name):
+        return getattr(self.policy, name)
+
+    def eval(self):
+        self.policy.eval()
+        return self
+
+    def reset(self):
+        self.policy.reset()
+
+    def predict_action_chunk(self, batch, generator=None):
+        n = KEYS[KEY]
+        given = torch.as_tensor(batch["proprio"][:, -n:], dtype=torch.float32, device=self.policy.device)
+        self.policy._keypoint_and_weights = lambda _batch: (given, [])  # weights feed only the training loss
+        try:
+            return self.policy.predict_action_chunk({**batch, "proprio": batch["proprio"][:, :-n]},
+                                                    generator=generator)
+        finally:
+            del self.policy._keypoint_and_weights
+
+
+def install_given() -> None:
+    """``Policy.load`` returns the run wrapped in a :class:`GivenKeypoint`."""
+    from incom.policies.base import Policy
+    load = Policy.load
+    Policy.load = lambda *args, **kwargs: GivenKeypoint(load(*args, **kwargs))
+
+
 def install_relay(spec: str) -> None:
     """``Policy.load`` (what ``incom eval`` calls) returns the oracle wrapped in a :class:`Relay`."""
     from incom.policies.base import Policy
@@ -461,6 +504,11 @@ def main() -> int:
         if KEYS[KEY] != 3:
             raise SystemExit(f"--relay fills a position (xyz); --key {KEY} is a pose")
         RELAY, argv = argv[1], argv[2:]
+    if argv[:1] == ["--given-keypoint"]:
+        if argv[1:2] != ["eval"] or KEYS[KEY] != 3:
+            raise SystemExit("--given-keypoint goes before eval, with --key obj_pos_wrt_base (an xyz)")
+        argv = argv[1:]
+        install_given()
     incom.data.make_dataset = make_dataset
     if RELAY is not None:
         install_relay(RELAY)

@@ -67,7 +67,10 @@ def test_the_yaw_key_is_the_objects_xyz_and_its_yaw_modulo_a_quarter_turn(monkey
                                            (["--aux", "nan", "train"], "finite and >= 0, got nan"),
                                            (["--relay", "colour", "train"], "goes before eval"),
                                            (["--relay", "colour"], "goes before eval"),
-                                           (["--relay", "colour", "eval"], "is a pose")])
+                                           (["--relay", "colour", "eval"], "is a pose"),
+                                           (["--given-keypoint", "eval"], "with --key obj_pos_wrt_base"),
+                                           (["--key", "obj_pos_wrt_base", "--given-keypoint", "train"],
+                                            "goes before eval")])
 def test_oracle_rejects_an_unknown_or_missing_key_or_aux_weight(monkeypatch, argv, message):
     oracle = load("oracle")
     for name in ("KEY", "AUX_WEIGHT", "AUX_FEED", "AUX_TF", "AUX_POINTS", "RELAY"):  # main() sets; restored
@@ -303,6 +306,30 @@ def test_relay_from_a_keypoint_run_renders_its_inputs_and_hands_the_oracle_its_k
     seen = relay.policy.seen["proprio"]
     torch.testing.assert_close(seen[:, :37], obs["proprio"])
     torch.testing.assert_close(seen[:, 37:], runner.keypoint_position(runner.prepare_batch(obs)))
+
+
+def test_given_keypoint_hands_the_runs_head_the_true_xyz_in_place_of_its_keypoint(monkeypatch):
+    from incom.policies import make_policy
+    from incom.testing import random_batch
+    oracle = load("oracle")
+    monkeypatch.setattr(oracle, "KEY", "obj_pos_wrt_base")
+    run = make_policy("incom", "tiny", keypoint_target="obj_pose_wrt_base", decoder="dense",
+                      **{"points.n_points": 300}).eval()
+    given = oracle.GivenKeypoint(run)
+    b = random_batch(2, S=37, N=300, img=56, seed=1)
+    obs = {k: v for k, v in b.items() if k != "actions"}
+    own = run.keypoint_position(run.prepare_batch(obs)).detach()
+
+    def chunk(policy, batch):
+        return policy.predict_action_chunk(batch, generator=torch.Generator().manual_seed(4))
+    plain = chunk(run, obs)
+    torch.testing.assert_close(chunk(given, {**obs, "proprio": torch.cat((obs["proprio"], own), 1)}), plain)
+    moved = chunk(given, {**obs, "proprio": torch.cat((obs["proprio"], own + 0.3), 1)})
+    assert not torch.allclose(moved, plain)  # the head reads what it is given
+    torch.testing.assert_close(run.last_keypoint, own + 0.3)
+    torch.testing.assert_close(chunk(run, obs), plain)  # the run itself is left as it was
+    with pytest.raises(SystemExit, match="not an incom run with a keypoint_target"):
+        oracle.GivenKeypoint(make_policy("mlp", "tiny"))
 
 
 def test_aux_tf_feeds_the_head_the_true_position_in_training_and_the_readout_at_test(monkeypatch):
