@@ -284,13 +284,8 @@ class RelayConfig:
         return self._spec
 
 
-class Relay:
-    """An oracle policy whose proprio ends with KEY's xyz, fed ``read(batch)`` there instead (evaluation)."""
-
-    def __init__(self, policy, read):
-        self.policy, self.read = policy, read
-        spec = getattr(read, "spec", None)  # a reader with its own inputs: the env makes those
-        self.config = policy.config if spec is None else RelayConfig(policy.config, spec)
+class Wrapped:
+    """A loaded policy seen through a wrapper that changes what its ``predict_action_chunk`` reads."""
 
     def __getattr__(self, name):
         return getattr(self.policy, name)
@@ -301,6 +296,18 @@ class Relay:
 
     def reset(self):
         self.policy.reset()
+
+
+class Relay(Wrapped):
+    """An oracle policy whose proprio ends with KEY's xyz, fed ``read(batch)`` there instead (evaluation)."""
+
+    def __init__(self, policy, read):
+        self.policy, self.read = policy, read
+        spec = getattr(read, "spec", None)  # a reader with its own inputs: the env makes those
+        self.config = policy.config if spec is None else RelayConfig(policy.config, spec)
+
+    def reset(self):
+        super().reset()
         if isinstance(self.read, ColourReader):
             self.read.last = None  # a new episode, a new disc
 
@@ -311,7 +318,7 @@ class Relay:
                                                 generator=generator)
 
 
-class GivenKeypoint:
+class GivenKeypoint(Wrapped):
     """An InCoM keypoint run whose head reads the true xyz (the env's proprio's last entries, which the run
     itself never sees) in place of its own keypoint (evaluation)."""
 
@@ -319,16 +326,6 @@ class GivenKeypoint:
         if not (isinstance(policy, InComPolicy) and policy.config.keypoint_target):
             raise SystemExit(f"--given-keypoint: {policy.name!r} is not an incom run with a keypoint_target")
         self.policy, self.config = policy, policy.config
-
-    def __getattr__(self, name):
-        return getattr(self.policy, name)
-
-    def eval(self):
-        self.policy.eval()
-        return self
-
-    def reset(self):
-        self.policy.reset()
 
     def predict_action_chunk(self, batch, generator=None):
         n = KEYS[KEY]
