@@ -143,7 +143,7 @@ class InComConfig(PolicyConfig):
     keypoint_jitter: tuple[float, ...] = ranged((0.0, 0.0), lo=0)
     # Training only: (metres, share) the head's copy of the keypoint is moved by Gaussian noise of this
     # sigma per axis and, in this share of frames, replaced by a random point of the cloud; (0, 0) = off.
-    # The head trains on keypoints nearer than the closed loop's, whose far-off reads land on other objects.
+    # Off: with the closed loop's error as noise the head stops reading the keypoint (pick.md section 12).
     keypoint_noise: tuple[float, ...] = ranged((0.0, 0.0), lo=0)
     # The keypoint's learning rate over the policy's: only its own loss trains it, and at the policy's rate
     # and steps it learns pick's cube far slower than the policy its actions (keypoint_probe.py).
