@@ -361,7 +361,7 @@ class InComPolicy(Policy):
         xyz, mask = batch["point_cloud"].float(), self._point_mask(batch)
         pick = torch.multinomial(mask.float() + 1e-9, 1)[:, 0]  # a valid point of each cloud
         swapped = torch.rand(len(kp), device=kp.device) < share
-        kp = torch.where(swapped[:, None], xyz[torch.arange(len(kp)), pick], kp)
+        kp = torch.where(swapped[:, None], xyz[torch.arange(len(kp), device=kp.device), pick], kp)
         return kp + sigma * torch.randn_like(kp)
 
     def _keypoint_target(self, batch: Batch) -> torch.Tensor:
